@@ -133,7 +133,7 @@ def test_pair_registration_convention_and_accuracy():
     amap = (to_big @ np.linalg.inv(np.vstack([m, [0, 0, 1]])))[:2]
     moving = cv2.warpAffine(big, amap, (w, h), flags=cv2.INTER_LANCZOS4 | cv2.WARP_INVERSE_MAP)
     est, info = register_pair(template, moving)
-    assert info["method"] == "ecc" and info["ecc"] > 0.99
+    assert info["method"] == "lk" and info["cc"] > 0.99
     assert corner_error(est, m, (h, w)) < 0.05
     # the phase-correlation shift alone is the displacement of the image centre, to ~ a pixel
     centre = np.array([(w - 1) / 2, (h - 1) / 2, 1.0])
@@ -157,7 +157,7 @@ def test_recovers_drift_and_magnification(surface, seed, bumps, bumps_aligned):
         a = estimate_alignment(stack)
     n = len(stack)
     assert a.reference == n // 2 and np.array_equal(a.matrices[n // 2], np.eye(2, 3))
-    assert all(p["method"] == "ecc" for p in a.pairs) and not a.notes
+    assert all(p["method"] == "lk" for p in a.pairs) and not a.notes
     assert max_corner_error(a, maps) < TOL_PX
     true_scale = np.sqrt(np.abs(np.linalg.det(maps[:, :, :2])))
     np.testing.assert_allclose(a.scale, true_scale, atol=1e-3)
@@ -195,13 +195,16 @@ def test_exposure_and_tone_mapping_do_not_fool_it(bumps, bumps_aligned):
 
 def test_blur_equalisation_removes_the_defocus_bias():
     """Registered without drift, a stack of a flat surface (every slice uniformly defocused) must
-    give identity maps; plain ECC is biased towards shrinking the blurrier slice."""
+    give identity maps pair by pair (no stack-wide scale fit); without the equalisation each pair
+    is biased towards shrinking the blurrier slice."""
     stack, _, _ = scatter_stack((128, 128), 9, surface="flat", blur=1.2, seed=4)
     eye = np.repeat(np.eye(2, 3)[None], 9, axis=0)
-    eq = estimate_alignment(stack)
-    plain = estimate_alignment(stack, equalise=False)
+    eq = estimate_alignment(stack, scale_degree=None)
+    plain = estimate_alignment(stack, equalise=False, scale_degree=None)
     assert max_corner_error(eq, eye) < 0.1
-    assert max_corner_error(plain, eye) > 3 * max_corner_error(eq, eye)
+    assert max_corner_error(plain, eye) > 2 * max_corner_error(eq, eye)
+    # the stack-wide fit of the magnification (default) averages what is left
+    assert max_corner_error(estimate_alignment(stack), eye) < 0.05
 
 
 # ----------------------------------------------------------------------------------------------
@@ -293,35 +296,63 @@ def test_blank_slice_falls_back_and_is_skipped(bumps):
         a = estimate_alignment(bad)
     by_slice = {p["slice"]: p for p in a.pairs}
     assert by_slice[7]["method"] == "phase"
-    assert by_slice[8]["method"] == "ecc" and by_slice[8]["neighbour"] == 6  # registered over slice 7
+    assert by_slice[8]["method"] == "lk" and by_slice[8]["neighbour"] == 6  # registered over slice 7
     assert any("slice 7" in n for n in a.notes)
     good = [k for k in range(len(stack)) if k != 7]
     assert max(corner_error(a.matrices[k], maps[k], a.shape) for k in good) < TOL_PX
 
 
-def test_scale_outlier_is_replaced_by_the_fit():
+def test_stack_fit_of_scale_and_rotation_follows_the_well_determined_pairs():
+    """_fit_steps: log-scale and rotation per slice step by inverse-variance weighted least
+    squares.  A pair near the fit (an estimation error) gets the fitted values, a pair far from
+    it (a real departure, as a hand-focused stack has) keeps its own; every pair keeps the image
+    of the centre it measured."""
     centre = np.array([50.0, 40.0])
     ref = 4
-    pairs = {}
+    step = 1.0025
+    pairs, var = {}, {}
     for b in range(9):
         if b == ref:
             continue
         a = b - 1 if b > ref else b + 1
-        s = 1.0025 if b > ref else 1 / 1.0025
+        s = step if b > ref else 1 / step
         pairs[b] = (a, np.array([[s, 0, (1 - s) * 30 + 0.5], [0, s, (1 - s) * 20 - 0.3]]))
-    bad = pairs[7][1].copy()
-    bad[:, :2] *= 1.01
-    pairs[7] = (6, bad)
+        var[b] = (1e-8, 1e-8)
+
+    def sim(s, th):
+        return s * np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+
+    near = pairs[7][1].copy()
+    near[:, :2] = sim(step * np.exp(4e-4), 3e-4)  # within the tolerance (7e-4): an estimation error
+    pairs[7] = (6, near)
+    var[7] = (1e-4, 1e-4)  # and ill-determined
+    far = pairs[1][1].copy()
+    far[:, :2] = sim(np.exp(-0.004) / step, 0.0)  # 0.4 % off the fit: a real departure
+    pairs[1] = (2, far)
     notes = []
-    fixed = al._fit_scale_steps(pairs, ref, 1, centre, notes)
-    assert len(notes) == 1 and "slice 7" in notes[0]
-    np.testing.assert_allclose(np.sqrt(np.linalg.det(fixed[7][1][:, :2])), 1.0025, rtol=1e-6)
-    # the centre maps where the rejected pair put it
+    fixed = al._fit_steps(pairs, var, ref, 1, centre, "similarity", notes)
+    assert len(notes) == 1 and f"{step:.6f}" in notes[0] and "[1]" in notes[0]
     c = np.append(centre, 1.0)
-    np.testing.assert_allclose(fixed[7][1] @ c, bad @ c, atol=1e-9)
     for b in pairs:
-        if b != 7:
-            np.testing.assert_array_equal(fixed[b][1], pairs[b][1])
+        m = fixed[b][1]
+        np.testing.assert_allclose(m @ c, pairs[b][1] @ c, atol=1e-9)
+        if b == 1:
+            np.testing.assert_allclose(np.linalg.det(m[:, :2]), np.linalg.det(pairs[1][1][:, :2]), rtol=1e-12)  # own scale
+            continue
+        want = step if b > ref else 1 / step
+        np.testing.assert_allclose(np.sqrt(np.linalg.det(m[:, :2])), want, rtol=1e-7)
+        assert abs(m[1, 0]) < 1e-7 and abs(m[0, 1]) < 1e-7  # rotation fitted to zero
+    # degree 2: log s(k) = c1 (k - ref) + c2 (k - ref)^2, a magnification ratio per step that
+    # changes linearly along the stack
+    c1, c2 = 0.002, 0.0001
+    logs = {b: c1 * (b - a) + c2 * ((b - ref) ** 2 - (a - ref) ** 2) for b, (a, _) in pairs.items()}
+    pairs2 = {b: (a, np.array([[np.exp(logs[b]), 0, 0.0], [0, np.exp(logs[b]), 0.0]])) for b, (a, _) in pairs.items()}
+    noisy = pairs2[7][1].copy()
+    noisy[:, :2] *= np.exp(5e-4)
+    pairs2[7] = (6, noisy)
+    fixed2 = al._fit_steps(pairs2, var, ref, 2, centre, "similarity", [])
+    for b in pairs2:
+        np.testing.assert_allclose(np.log(np.sqrt(np.linalg.det(fixed2[b][1][:, :2]))), logs[b], atol=1e-7)
 
 
 def test_to_json_is_serialisable_and_faithful(bumps_aligned):
@@ -332,7 +363,7 @@ def test_to_json_is_serialisable_and_faithful(bumps_aligned):
     np.testing.assert_allclose(d["scale"], a.scale)
     np.testing.assert_allclose(np.array(d["shift_px"]), a.shift)
     assert d["coverage_fraction"] == pytest.approx(a.coverage.mean())
-    assert len(d["pairs"]) == a.n_slices - 1 and all(p["method"] == "ecc" for p in d["pairs"])
+    assert len(d["pairs"]) == a.n_slices - 1 and all(p["method"] == "lk" for p in d["pairs"])
     ident = Alignment.identity(5, (10, 12))
     assert ident.coverage.all() and ident.reference == 2 and np.allclose(ident.matrices, np.eye(2, 3))
 
@@ -409,7 +440,7 @@ def test_pcb_all_in_focus_aligned_beats_unaligned():
     if not (PCB / "expected.jpg").is_file():
         pytest.skip(f"pcb_focus_stack not found at {PCB}")
     _, _, _, a, s_u, s_a = pcb_fusions(4)
-    assert all(p["method"] == "ecc" for p in a.pairs)
+    assert all(p["method"] == "lk" for p in a.pairs)
     # the magnification changes monotonically with focus (about 0.5-1 % per frame)
     assert np.all(np.diff(a.scale) < 0) and a.scale[0] > 1.01 and a.scale[-1] < 0.99
     assert s_a > s_u + 0.1

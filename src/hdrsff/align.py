@@ -5,77 +5,98 @@ is not telecentric, the magnification changes with focus ("focus breathing";
 ``shared/spec/hdr.md`` section 4.2).  The paper aligns its slices with phase correlation
 (Kuglin & Hines 1975, paper section 2, ref. [12]); pure translation leaves a radial
 misregistration that grows towards the image edges, so here phase correlation only initialises
-an area-based refinement with a similarity model.
+an area-based fit of a similarity (or another model of :data:`MODELS`).
+
+The difficulty is that neighbouring slices of a deep specimen are not two views of one image:
+defocus changes what each region looks like, differently across the field.  Registered
+naively (ECC on the slices SFF measures, the previous version of this module), the simulator's
+screw and dome read about 0.25 % of magnification per slice where there is none (6-7 px at the
+corners of a 14-slice stack).  Three things cause it, and the steps below answer each.
+
+* A blurred highlight or edge is not, in a log or display encoding, the encoding of its sharp
+  version blurred: in log the halo of a blooming highlight grows with the blur, and the 50 %
+  point of a blurred edge moves towards its dark side.  Defocus blurs *light*: the registration
+  works on linear light (the HDR radiance when it is given, else the images linearised).
+* Between two differently defocused images any intensity fit is biased towards the scale that
+  shrinks the blurrier one.  Each pair is blur-equalised in linear light (the sharper image is
+  blurred locally, in scatter form, until the band energies agree), and registered on a
+  representation that follows the phase of the texture more than its amplitude.
+* Where the surface is inclined, the blur changes across the texture, and the texture is
+  displaced from slice to slice along the blur gradient (by the gather-form defocus of the
+  simulator, Pertuz's model ``focus_measures.md`` 5.1, by ~ kappa^2 dz grad h per slice): on
+  a dome that displacement *is* a scale.  The fine fit is weighted towards flat regions, found
+  from a rough depth of the coarsely aligned stack; what bias is left is averaged by fitting
+  the magnification over the stack.
 
 Algorithm (:func:`estimate_alignment`)
 --------------------------------------
-1. Each slice is reduced to one grey float32 image that does not depend on exposure (a
-   tone-mapped slice or log radiance: the slices of one exposure bracket share one transform,
-   estimated once on that image), downsampled by ``INTER_AREA`` to at most ``max_size`` pixels.
-2. Every slice ``b`` is registered to its neighbour ``a`` one step closer to the reference slice
-   (``P // 2``, ``formats.md`` "Reconstruction outputs").  Far-from-focus slices are too blurred
-   to be registered to the reference directly; their neighbours look alike (the neighbour chain
-   of focus-stack, ``hdr.md`` 4.2).
-3. Pair registration (:func:`register_pair`):
+1. Every slice is reduced to linear-light luminance (``linear`` given: that; else
+   ``domain``: sRGB-decoded display values or ``exp`` of log values), downsampled
+   (``INTER_AREA``) to at most ``max_size`` px, divided by its local mean (Gaussian, 16 px: an
+   exposure-free image, still linear at the scale of the defocus).  Registration image: its
+   band-pass ``G_1 - G_3`` divided by the local amplitude ``sqrt(G_3 * B^2 + floor)``
+   (``_representation``); the floor, twice the median local energy, keeps noise-only regions
+   from being amplified.  Ladders of band energies (``log G_6 * (Laplacian G_0.5 * (G_s * x))^2``,
+   ``s = 0, 0.5, ... max_blur`` px, stored at half size) for the equalisation.
+2. Coarse chain: every slice ``b`` is registered to its neighbour ``a`` one step closer to the
+   reference (``P // 2``): phase correlation of gradient magnitudes (``hdr.md`` 4.1,
+   :func:`cv2.phaseCorrelate`, at <= 256 px), then Gauss-Newton on the half-size registration
+   images.  The maps are composed onto the reference grid.
+3. Weights on the reference grid: the coverage of every slice (eroded by 3 px: the frames of a
+   drifting acquisition do not repeat their borders, and the simulator fills them by
+   reflection), times ``1 / (1 + (|grad depth| / flat_slope)^2)``, the depth a focus-measure
+   argmax of the coarsely aligned slices (:func:`_flat_weight`).
+4. Fine fit of each pair: blur equalisation in linear light (:func:`_equalised_pair`) with the
+   coarse map, registration images of the equalised pair, weighted Gauss-Newton at the working
+   size with a Cauchy re-weighting of the residuals and Lanczos-4 resampling (:func:`_lk`).
+5. Stack-wide fit (``scale_degree``, default 1): ``log`` scale and rotation of slice ``k`` as a
+   polynomial in ``k - ref`` by inverse-variance weighted least squares over the pairs; a pair
+   whose scale is off the fit by more than 7e-4 per step and 25 standard errors keeps its own
+   (an uneven focus step is real, :func:`_fit_steps`).  Translations stay per pair.
+6. Composition ``M_b = T_ab o M_a``, ``M_ref = I``; coverage; gains (least-squares brightness
+   factor per slice, :func:`normalise_brightness`).
 
-   * translation by phase correlation (``hdr.md`` 4.1), ``R = F_a F_b* / |F_a F_b*|``, on the
-     Hann-windowed, mean-free gradient magnitude (defocus and exposure differ between the two
-     images; the gradient magnitude and the spectral whitening remove both offsets and gains),
-     sub-pixel by the upsampled DFT of Guizar-Sicairos et al. 2008
-     (:func:`skimage.registration.phase_cross_correlation`), at the coarse level (longer side
-     <= 512 px; at 2048 px the whitened spectrum of a JPEG pair of pcb_focus_stack was
-     dominated by noise and gave a wrong peak);
-   * ECC (Evangelidis & Psarakis 2008, :func:`cv2.findTransformECC`) initialised with that
-     shift, at the coarse level (a full-size pass for small images); ECC maximises the
-     correlation coefficient, which is invariant to an affine change of brightness, so
-     exposure or tone-mapping differences do not bias it.  Deviation from OpenCV's use: its
-     ``gaussFiltSize`` pre-filter is replaced by a border-safe one (``_ecc``);
-   * blur equalisation (``_equalise_blur``): where one image is locally sharper it is blurred
-     to the other's sharpness, because a correlation fit between differently defocused images
-     is biased towards the scale that shrinks the blurrier one (this is the largest error
-     source across defocus; see the measurements below);
-   * ECC again at the working resolution on the equalised pair.  ``model="similarity"``
-     (scale, rotation, shift) and ``"scale"`` (scale and shift): OpenCV has no similarity
-     mode, so ECC runs with ``MOTION_AFFINE`` and the linear part is projected onto the model
-     (the Frobenius-nearest ``[[p, -q], [q, p]]`` or ``s I``), keeping the mapping of the image
-     centre, followed by a short translation-only ECC polish with the projected linear part
-     fixed;
-   * if ECC raises (no convergence) or returns an implausible map (``_implausible``: scale
-     step > 10 %, rotation > 0.05 rad, image centre more than ``max(3 px, 2 %)`` away from
-     the phase-correlation shift), the pair falls back to the phase-correlation translation
-     and says so (``Alignment.notes``, and an :class:`AlignmentWarning`); the next slice is
-     then registered over the failed one (to the slice two steps closer to the reference).
-
-4. The pair maps are composed onto the reference grid: ``M_b = T_ab o M_a``, ``M_ref = I``.
-   Optionally (``scale_degree``) the per-step scale factors are fitted with a low-order
-   polynomial in the slice index and outliers (> 3.5 robust sigmas) are replaced by the fit.
-5. Coverage: the reference-grid pixels whose position maps inside every slice.  Gains: one
-   least-squares brightness factor per slice (:func:`normalise_brightness`).
+A pair whose fit fails (singular, implausible -- scale step > 10 %, rotation > 0.05 rad, the
+image centre more than ``max(3 px, 2 %)`` from the phase-correlation shift --, or whose
+registration images correlate below 0.2) falls back to the phase-correlation shift, or to the
+identity when phase correlation is inconclusive too, and says so (``Alignment.notes``, an
+:class:`AlignmentWarning`); the next slice is then registered over the failed one.
 
 Conventions
 -----------
 ``Alignment.matrices[k]`` is the 2 x 3 affine map from reference-grid pixel coordinates
 ``(x, y)`` (x = column, pixel centres at integers) to slice ``k``'s pixel coordinates, so slice
 ``k`` is resampled onto the reference grid with ``cv2.warpAffine(..., flags=WARP_INVERSE_MAP)``
-(:func:`warp_slice`).  This is the direction of ``cv2.findTransformECC`` (template -> input).
+(:func:`warp_slice`).  This is the direction of ``cv2.findTransformECC`` (template -> input)
+and of the simulator's ``slice_affine``.
 
-Measurements (``tests/test_align.py`` stacks: 9 slices, 160 x 160 px, scatter-form defocus
-0.8 px/um, noise 0.005, random-walk drift <= 10 px, magnification 1.0025 per slice; largest
-corner error of the composed maps over 6 stacks, "bumps" and "cone" surfaces):
+Measurements
+------------
+Largest corner error over all slices, simulator (``simulate(name, drift_px=10,
+magnification=0.0025)``, 512 x 384 px, 14 slices, HDR brackets, seed 0; registered on the merged
+radiance), and time of :func:`estimate_alignment` on 2 cores:
 
-* similarity (affine ECC projected, translation polished) 0.04-0.10 px; without the polish the
-  same to 0.005 px; the affine maps themselves 0.05-0.11 px; scale + shift 0.03-0.10 px;
-  translation only 1.2-1.3 px.
-* without the blur equalisation 0.08-0.16 px (0.19 px at 1.2 px/um, against 0.14 px with it);
-  a flat stack defocused uniformly by up to 4.8 px: 0.48 px plain, 0.07 px equalised.
-* Fourier-Mellin scale (log-polar phase correlation of the log-magnitude spectra, tried for
-  this choice, not kept): on a pair with a true scale step of 1.0025 it returned 1.0000 to
-  1.0013, against an ECC error below 3e-4.  Defocus changes the magnitude spectrum radially,
-  the very direction that encodes scale, and a 0.25 % step is 0.23 px of log-radius at 512
-  radial samples.
-* pcb_focus_stack (7 frames 2048 x 1536, registered at 1024 px): scale 1.0209 (first frame)
-  to 0.9837 (last), 7 s on 2 cores; registered at full size instead: the same maps within
-  0.15 px at the corners (36 s).
+=================  =========  =============  =========  ============
+stack               screw      screw, drift   dome       dome, drift
+=================  =========  =============  =========  ============
+previous (ECC)      6.7 px     7.5 px         6.1 px     6.7 px
+this module         0.08 px    0.09 px        0.02 px    0.05 px
+=================  =========  =============  =========  ============
+
+Scatter-form defocus instead: 0.09 / 0.12 / 0.05 / 0.05 px; other seeds <= 0.16 px; at 384 x 288
+<= 0.16 px.  1.0-1.7 s per stack (the ECC version: 2.5-4 s).  Each piece matters (worst of the
+eight stacks above, gather and scatter): registered on the display images SFF measures instead
+of the radiance 0.78 px; without the flat-region weights 1.6 px (the dome: its cap is a
+scale-like displacement field); per-pair scales and rotations, no stack fit, 0.34 px (the top
+slices of the dome, whose sharp structure is a specular highlight, are the least determined);
+without the blur equalisation 0.17 px.  ``tests/test_align.py`` synthetic stacks (160 px, 9
+slices): 0.02-0.06 px.  pcb_focus_stack at 1/4 and 1/2 size (JPEG, display-encoded): SSIM of
+the fusion with focus-stack's expected.jpg 0.937 and 0.915 (ECC version 0.941 / 0.925; with
+``max_size=1024`` at 1/2 size 0.923), magnification 1.0208 (first frame) to 0.9835 (last).
+
+Deliberate deviations: OpenCV's bicubic warp is not used in the fine fit (it biases a 512 px
+similarity by 0.05-0.1 px at the corners, Lanczos-4 by 0.005 px); no Fourier-Mellin (defocus
+changes the magnitude spectrum radially, the direction that encodes scale).
 """
 from __future__ import annotations
 
@@ -94,7 +115,9 @@ __all__ = [
     "estimate_alignment",
     "register_pair",
     "warp_slice",
+    "unwarp_slice",
     "apply_alignment",
+    "warp_volume",
     "normalise_brightness",
     "coverage_mask",
     "corner_error",
@@ -103,22 +126,13 @@ __all__ = [
 MODELS = ("translation", "euclidean", "scale", "similarity", "affine")
 """Motion models: shift (2 DOF), rotation + shift (3), scale + shift (3), similarity (4), affine (6)."""
 
-_ECC_MOTION = {
-    "translation": cv2.MOTION_TRANSLATION,
-    "euclidean": cv2.MOTION_EUCLIDEAN,
-    "scale": cv2.MOTION_AFFINE,
-    "similarity": cv2.MOTION_AFFINE,
-    "affine": cv2.MOTION_AFFINE,
-}
-_COARSE_SIZE = 256  # the coarse ECC level has at most this many pixels along its longer side
 _MAX_SCALE_STEP = 0.1  # a pair whose scale differs from 1 by more than 10 % is implausible
 _MAX_SHEAR = 0.1  # nor one whose linear part is that far from a similarity
 _MAX_ROTATION = 0.05  # rad; a focal stack does not rotate between slices by more
-_MIN_PHASE_RESPONSE = 0.1  # below this the phase-correlation peak is not trusted (unrelated images: ~0.04)
-
+_MIN_PHASE_RESPONSE = 0.02  # below this the phase-correlation peak is not trusted (cv2.phaseCorrelate's response)
 
 class AlignmentWarning(UserWarning):
-    """A slice pair could not be registered by ECC and fell back to phase correlation."""
+    """A slice pair could not be registered and fell back to phase correlation (or was skipped)."""
 
 
 @dataclass
@@ -146,13 +160,17 @@ class Alignment:
         The motion model used.
     pairs : list of dict
         One entry per registered pair: ``slice``, ``neighbour`` (the slice it was registered
-        to), ``method`` (``"ecc"`` or ``"phase"``), ``ecc`` (final correlation coefficient or
-        None), ``phase_response``, ``phase_shift`` (x, y, pixels of the working resolution)
-        and ``note``.
+        to), ``method`` (``"lk"``: Gauss-Newton fit, or ``"phase"``: fallback), ``cc``
+        (correlation of the two registration images after the fit, or None), ``phase_response``,
+        ``phase_shift`` (x, y, pixels of the working resolution) and ``note``.
     notes : list of str
-        Human-readable warnings (ECC fallbacks, skipped slices, rejected scale outliers).
+        Human-readable warnings (fallbacks, skipped slices).
     working_scale : float
         Resolution of the registration relative to the images (``max_size`` / longer side, <= 1).
+    fit : str
+        What the stack-wide fit of the magnification found (:func:`_fit_steps`), "" without.
+    domain : str
+        Intensity domain the registration linearised ("linear", "display" or "log").
     """
 
     matrices: np.ndarray
@@ -165,6 +183,8 @@ class Alignment:
     pairs: list = field(default_factory=list)
     notes: list = field(default_factory=list)
     working_scale: float = 1.0
+    fit: str = ""
+    domain: str = ""
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -198,6 +218,8 @@ class Alignment:
             "working_scale": float(self.working_scale),
             "pairs": [_jsonable(p) for p in self.pairs],
             "notes": list(self.notes),
+            "fit": self.fit,
+            "domain": self.domain,
         }
 
 
@@ -213,8 +235,6 @@ def _jsonable(d: dict) -> dict:
         else:
             out[k] = v
     return out
-
-
 # ----------------------------------------------------------------------------------------------
 # affine helpers (2 x 3 matrices acting on column vectors (x, y, 1))
 
@@ -241,29 +261,6 @@ def _rescale(m, fx: float, fy: float | None = None) -> np.ndarray:
     fy = fx if fy is None else fy
     s = np.array([[fx, 0.0, 0.5 * fx - 0.5], [0.0, fy, 0.5 * fy - 0.5]])
     return (_h(s) @ _h(m) @ np.linalg.inv(_h(s)))[:2]
-
-
-def _project(m, model: str, centre) -> np.ndarray:
-    """Nearest (Frobenius) linear part of the model; translation adjusted so ``centre`` maps alike."""
-    m = np.asarray(m, np.float64)
-    a = m[:, :2]
-    if model == "similarity":
-        p = 0.5 * (a[0, 0] + a[1, 1])
-        q = 0.5 * (a[1, 0] - a[0, 1])
-        b = np.array([[p, -q], [q, p]])
-    elif model == "scale":
-        s = 0.5 * (a[0, 0] + a[1, 1])
-        b = np.array([[s, 0.0], [0.0, s]])
-    elif model == "euclidean":
-        th = math.atan2(a[1, 0] - a[0, 1], a[0, 0] + a[1, 1])
-        b = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
-    elif model == "translation":
-        b = np.eye(2)
-    else:
-        return m.copy()
-    c = np.asarray(centre, np.float64)
-    t = m[:, 2] + (a - b) @ c
-    return np.concatenate([b, t[:, None]], axis=1)
 
 
 def _scale_of(m) -> float:
@@ -303,83 +300,11 @@ def _resize(img: np.ndarray, f: float) -> np.ndarray:
     return cv2.resize(np.ascontiguousarray(img, np.float32), size, interpolation=cv2.INTER_AREA)
 
 
-def _standardise(img: np.ndarray) -> np.ndarray:
-    """Zero mean, unit variance (float32); a constant image stays zero."""
-    img = np.asarray(img, np.float32)
-    m, s = cv2.meanStdDev(img)
-    s = float(s.ravel()[0])
-    return ((img - np.float32(m.ravel()[0])) / np.float32(s if s > 0 else 1.0)).astype(np.float32)
-
-
 def _gradient_magnitude(img: np.ndarray) -> np.ndarray:
     g = cv2.GaussianBlur(img, (0, 0), 1.0)
     gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3)
     gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
     return cv2.magnitude(gx, gy)
-
-
-# ----------------------------------------------------------------------------------------------
-# pair registration
-
-
-def _phase_shift(template: np.ndarray, moving: np.ndarray, upsample: int = 20):
-    """Translation ``d`` (x, y) with ``moving(x + d) ~ template(x)``, and the correlation peak.
-
-    Phase correlation of the Hann-windowed, mean-free gradient magnitudes (``hdr.md`` 4.1),
-    sub-pixel by the upsampled DFT.  The peak height of the normalised phase correlation
-    surface is returned as the response: 1 for a pure shift, 0.3 to 0.7 for neighbouring
-    slices of the test stacks, 0.04 for unrelated images of 128 x 128 px.
-    """
-    from skimage.registration import phase_cross_correlation
-
-    h, w = template.shape
-    win = cv2.createHanningWindow((w, h), cv2.CV_32F)
-    ga = _gradient_magnitude(template)
-    gb = _gradient_magnitude(moving)
-    ga = (ga - ga.mean()) * win
-    gb = (gb - gb.mean()) * win
-    if not (np.abs(ga).max() > 0 and np.abs(gb).max() > 0):
-        return np.zeros(2), 0.0  # an image without structure: no shift can be measured
-    shift, _, _ = phase_cross_correlation(ga, gb, upsample_factor=upsample, normalization="phase")
-    # skimage returns the (row, col) shift that registers ``moving`` onto ``template``:
-    # moving(x - shift) ~ template(x)  ->  d = -shift, in (x, y) order.
-    d = np.array([-float(shift[1]), -float(shift[0])])
-    fa = np.fft.rfft2(ga)
-    fb = np.fft.rfft2(gb)
-    r = fa * np.conj(fb)
-    r /= np.maximum(np.abs(r), 1e-30)
-    response = float(np.fft.irfft2(r, s=ga.shape).max())
-    return d, response
-
-
-def _ecc(template, moving, warp, motion, iterations, eps, sigma) -> tuple[float, np.ndarray]:
-    """ECC with border-safe smoothing: ``moving(W x) ~ template(x)``.
-
-    OpenCV's own ``gaussFiltSize`` blurs both images with a reflected border, so the pixels
-    near the borders disagree between the two images and bias the fit (measured: 0.02 px at
-    ``gaussFiltSize=1`` and 0.04 / 0.08 px at 5 / 9 on a pure similarity of a synthetic
-    texture).  Here both images are blurred by ``sigma`` first, the template loses a band of
-    ``ceil(3 sigma) + 1`` pixels at its border, and the same band of ``moving`` is masked out.
-    """
-    band = int(math.ceil(3.0 * sigma)) + 1 if sigma > 0 else 1
-    h, w = template.shape
-    if min(h, w) <= 4 * band:
-        band = 0
-    if sigma > 0:
-        template = cv2.GaussianBlur(template, (0, 0), sigma)
-        moving = cv2.GaussianBlur(moving, (0, 0), sigma)
-    mask = np.zeros(moving.shape, np.uint8)
-    if band:
-        template = template[band:-band, band:-band]
-        mask[band:-band, band:-band] = 1
-    else:
-        mask[:] = 1
-    shift = np.array([[1.0, 0.0, band], [0.0, 1.0, band]])
-    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, int(iterations), float(eps))
-    w0 = _compose(warp, shift).astype(np.float32)
-    cc, w1 = cv2.findTransformECC(np.ascontiguousarray(template), np.ascontiguousarray(moving), w0, motion, crit,
-                                  mask, 1)
-    return float(cc), _compose(np.asarray(w1, np.float64), np.array([[1.0, 0.0, -band], [0.0, 1.0, -band]]))
 
 
 def _implausible(m, model: str, shift=None, centre=None) -> str:
@@ -410,95 +335,6 @@ def _implausible(m, model: str, shift=None, centre=None) -> str:
     return ""
 
 
-_EQ_STEP = 0.5  # blur ladder step of the equalisation, pixels
-
-
-def _band_energy(img: np.ndarray, window: float) -> np.ndarray:
-    """Local energy of the band-passed image: ``G_window * (Laplacian(G_1 * img))^2``."""
-    lap = cv2.Laplacian(cv2.GaussianBlur(img, (0, 0), 1.0), cv2.CV_32F)
-    return cv2.GaussianBlur(lap * lap, (0, 0), window)
-
-
-def _blur_to_match(img: np.ndarray, target: np.ndarray, window: float, max_blur: float) -> np.ndarray:
-    """Per-pixel extra Gaussian blur (px) that brings ``img``'s band energy down to ``target``.
-
-    ``img`` is blurred at a ladder ``0, 0.5, 1, ... max_blur``; the blur is interpolated (in
-    log energy) between the two levels whose energies bracket the target; 0 where ``img`` is
-    already at or below the target, ``max_blur`` where even that is not enough.
-    """
-    n = int(math.ceil(max_blur / _EQ_STEP))
-    tiny = np.float32(1e-20)
-    lt = np.log(target + tiny)
-    prev = np.log(_band_energy(img, window) + tiny)
-    sigma = np.zeros(img.shape, np.float32)
-    todo = prev > lt
-    for i in range(1, n + 1):
-        if not todo.any():
-            break
-        cur = np.log(_band_energy(cv2.GaussianBlur(img, (0, 0), i * _EQ_STEP), window) + tiny)
-        hit = todo & (cur <= lt)
-        if hit.any():
-            t = np.clip((prev - lt) / np.maximum(prev - cur, np.float32(1e-6)), 0, 1)
-            sigma[hit] = ((i - 1 + t) * _EQ_STEP)[hit]
-        todo &= ~hit
-        prev = cur
-    sigma[todo] = n * _EQ_STEP
-    return sigma
-
-
-def _scatter_blur(img: np.ndarray, sigma: np.ndarray) -> np.ndarray:
-    """Space-variant Gaussian blur in *scatter* form: every pixel spreads with its own ``sigma``.
-
-    ``sum_i G_{s_i} * (img w_i)`` with ``w_i`` the linear-interpolation weights of ``sigma``
-    between ladder levels ``s_i = 0.5 i``.  Unlike the gather form (each output pixel averages
-    with its own width) it moves no feature where the blur varies, so it does not distort the
-    geometry that is being measured.
-    """
-    u = np.clip(sigma / _EQ_STEP, 0, None).astype(np.float32)
-    k = np.floor(u).astype(np.int32)
-    f = u - k
-    out = np.zeros_like(img)
-    for i in range(int(k.max()) + 2):
-        wi = np.where(k == i, 1 - f, 0) + np.where(k + 1 == i, f, 0)
-        if not wi.any():
-            continue
-        src = (img * wi).astype(np.float32)
-        out += cv2.GaussianBlur(src, (0, 0), i * _EQ_STEP, borderType=cv2.BORDER_REFLECT) if i else src
-    return out
-
-
-def _equalise_blur(a: np.ndarray, b: np.ndarray, m, *, window: float = 6.0, max_blur: float = 8.0):
-    """Blur the sharper of two roughly registered images, locally, to the other's sharpness.
-
-    Why: between two slices with different defocus, ECC (and any intensity-based fit) is biased
-    towards the scale that shrinks the blurrier image, since shrinking sharpens it (measured:
-    a sharp template and a copy blurred by 3 px, 128 px images, gave a scale error of 5e-4,
-    0.1 px at the corners; a stack with uniform defocus steps 0.5 px at blur 1.2 px/um).
-    Where one image is sharper (band energy :func:`_band_energy` in a ``window``-px
-    neighbourhood) it is blurred in scatter form until the energies agree; both images then
-    carry the same local blur, the bias vanishes (flat stack: 0.5 px -> 0.003 px).  ``m`` maps
-    ``a``'s grid to ``b``'s; the blur map of ``b`` is computed on ``a``'s grid and carried back.
-    The local contrast of ``b`` is first matched to ``a`` by the ratio of the standard deviations
-    of the two images low-passed by ``2 max_blur`` (a scale the defocus hardly changes).
-    """
-    h, w = a.shape
-    bw = cv2.warpAffine(b, np.asarray(m, np.float64), (w, h), flags=cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP,
-                        borderMode=cv2.BORDER_REFLECT)
-    big = 2.0 * max_blur
-    sa = float(cv2.GaussianBlur(a, (0, 0), big).std())
-    sb = float(cv2.GaussianBlur(bw, (0, 0), big).std())
-    gain = np.float32(sa / sb) if sb > 0 and sa > 0 else np.float32(1.0)
-    bw = bw * gain
-    ea = _band_energy(a, window)
-    eb = _band_energy(bw, window)
-    sig_a = cv2.GaussianBlur(_blur_to_match(a, eb, window, max_blur), (0, 0), window)
-    sig_b = cv2.GaussianBlur(_blur_to_match(bw, ea, window, max_blur), (0, 0), window)
-    # carry b's blur map to b's own grid: out(u) = sig_b(m^-1 u)
-    sig_b = cv2.warpAffine(sig_b, np.asarray(m, np.float64), (b.shape[1], b.shape[0]), flags=cv2.INTER_LINEAR,
-                           borderMode=cv2.BORDER_REPLICATE)
-    return _scatter_blur(a, sig_a), _scatter_blur(b, sig_b)
-
-
 def _short(err: Exception) -> str:
     """One line from an exception (OpenCV's ``file:line: error: (-7:Iterations ...) text in function``)."""
     text = " ".join(str(err).split())
@@ -508,105 +344,903 @@ def _short(err: Exception) -> str:
     return text or type(err).__name__
 
 
-def register_pair(
-    template,
-    moving,
+# ----------------------------------------------------------------------------------------------
+# the image the registration sees
+
+
+def _domain_of(images) -> str:
+    """Guess the intensity domain of a stack: integer or [0, 1] float -> "display"; clearly
+    negative values (more than 5 % of the range below zero) -> "log"; else "linear"."""
+    first = np.asarray(images[0])
+    if np.issubdtype(first.dtype, np.integer):
+        return "display"
+    lo = min(float(np.min(x)) for x in images)
+    hi = max(float(np.max(x)) for x in images)
+    if lo < -0.05 * max(hi - lo, 1e-12):
+        return "log"
+    if lo >= 0.0 and hi <= 1.0 + 1e-6:
+        return "display"
+    return "linear"
+
+
+def _to_linear(img: np.ndarray, domain: str) -> np.ndarray:
+    """Linear light (float32, >= 0) from a grey image in ``domain``.
+
+    "display": the sRGB transfer function is inverted (IEC 61966-2-1; the curve of 8-bit cameras
+    and of the tone mappers' display encoding); "log": ``exp`` (natural log radiance, any offset);
+    "linear": negative values (noise) are clipped to 0.
+    """
+    x = np.asarray(img, np.float32)
+    if domain == "linear":
+        return np.maximum(x, 0.0)
+    if domain == "log":
+        return np.exp(x - np.float32(x.max())).astype(np.float32)
+    if domain == "display":
+        x = np.clip(x, 0.0, 1.0)
+        return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4).astype(np.float32)
+    raise ValueError(f"domain must be 'auto', 'linear', 'display' or 'log', not {domain!r}")
+
+
+def _local_mean(img: np.ndarray, sigma: float) -> np.ndarray:
+    """Gaussian local mean of width ``sigma`` px, computed at reduced size for wide kernels."""
+    h, w = img.shape
+    f = 1.0
+    while sigma * f > 4.0 and min(h, w) * f >= 32:
+        f *= 0.5
+    if f == 1.0:
+        return cv2.GaussianBlur(img, (0, 0), sigma, borderType=cv2.BORDER_REFLECT)
+    small = cv2.resize(img, (max(1, round(w * f)), max(1, round(h * f))), interpolation=cv2.INTER_AREA)
+    small = cv2.GaussianBlur(small, (0, 0), sigma * f, borderType=cv2.BORDER_REFLECT)
+    return cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
+
+
+def _normalised(lin: np.ndarray, sigma: float) -> np.ndarray:
+    """``L / (G_sigma * L)``: linear light divided by its local mean (exposure-free, still linear in
+    ``L`` at the scale of the defocus since the divisor is much smoother than the blur)."""
+    mean = _local_mean(lin, sigma)
+    return (lin / (mean + np.float32(1e-3 * max(float(mean.mean()), 1e-30)))).astype(np.float32)
+
+
+def _representation(norm: np.ndarray, band=(1.0, 3.0), envelope: float = 3.0, floor: float = 2.0) -> np.ndarray:
+    """Band-pass ``G_b1 - G_b2`` of the normalised image, divided by its local amplitude.
+
+    ``B / sqrt(G_envelope * B^2 + floor * median(G_envelope * B^2))``: the envelope division makes
+    the registration follow the *phase* of the texture (unchanged by a symmetric blur) rather than
+    its amplitude (changed by defocus); the floor keeps noise-only regions (amplitude below the
+    typical one) from being amplified to unit contrast.
+    """
+    bp = cv2.GaussianBlur(norm, (0, 0), band[0]) - cv2.GaussianBlur(norm, (0, 0), band[1])
+    if envelope <= 0:
+        return bp.astype(np.float32)
+    e = cv2.GaussianBlur(bp * bp, (0, 0), envelope)
+    fl = np.float32(floor * max(float(np.median(e[::3, ::3])), 1e-30))
+    return (bp / np.sqrt(e + fl)).astype(np.float32)
+
+
+# ----------------------------------------------------------------------------------------------
+# blur equalisation
+
+
+_EQ_STEP = 0.5  # blur ladder step of the equalisation, pixels of the working grid
+
+
+def _ladder(norm: np.ndarray, levels: int, step: float, window: float) -> np.ndarray:
+    """Log band energy of an image blurred by ``0, step, ..., levels * step`` px, at half size.
+
+    ``log(G_window * (Laplacian(G_0.5 * (G_s * img)))^2)`` per level ``s`` (``levels + 1``
+    float32 maps at half the image size: the energies are smooth, the band is that of the full
+    grid -- the finest, most sensitive to a small change of blur).  The blurs are incremental.
+    """
+    h, w = norm.shape
+    hh, hw = max(8, round(h / 2)), max(8, round(w / 2))
+    out = np.empty((levels + 1, hh, hw), np.float32)
+    x = norm
+    prev = 0.0
+    tiny = np.float32(1e-20)
+    for i in range(levels + 1):
+        s = i * step
+        if i:
+            x = cv2.GaussianBlur(x, (0, 0), math.sqrt(s * s - prev * prev), borderType=cv2.BORDER_REFLECT)
+            prev = s
+        lap = cv2.Laplacian(cv2.GaussianBlur(x, (0, 0), 0.5), cv2.CV_32F)
+        e = cv2.resize(lap * lap, (hw, hh), interpolation=cv2.INTER_AREA)
+        out[i] = np.log(cv2.GaussianBlur(e, (0, 0), 0.5 * window) + tiny)
+    return out
+
+
+def _blur_from_ladder(ladder: np.ndarray, target: np.ndarray, step: float) -> np.ndarray:
+    """Per-pixel extra blur (px) at which ``ladder`` (log energies) falls to ``target``.
+
+    Interpolated linearly between the two ladder levels that bracket the target; 0 where the
+    image is already at or below the target, the last level where even that is not enough.
+    """
+    n = ladder.shape[0] - 1
+    sigma = np.zeros(target.shape, np.float32)
+    todo = ladder[0] > target
+    for i in range(1, n + 1):
+        if not todo.any():
+            break
+        hit = todo & (ladder[i] <= target)
+        if hit.any():
+            t = np.clip((ladder[i - 1] - target) / np.maximum(ladder[i - 1] - ladder[i], np.float32(1e-6)), 0, 1)
+            sigma[hit] = ((i - 1 + t) * step)[hit]
+        todo &= ~hit
+    sigma[todo] = n * step
+    return sigma
+
+
+def _scatter_blur(img: np.ndarray, sigma: np.ndarray) -> np.ndarray:
+    """Space-variant Gaussian blur in *scatter* form: every pixel spreads with its own ``sigma``.
+
+    ``sum_i G_{s_i} * (img w_i)`` with ``w_i`` the linear-interpolation weights of ``sigma``
+    between ladder levels ``s_i = 0.5 i``.  Unlike the gather form (each output pixel averages
+    with its own width) it moves no feature where the blur varies, so it does not distort the
+    geometry that is being measured, and it is what defocus does to the light of each surface
+    point.
+    """
+    u = np.clip(sigma / _EQ_STEP, 0, None).astype(np.float32)
+    out = np.zeros_like(img)
+    for i in range(int(math.floor(float(u.max()))) + 2):
+        wi = np.maximum(np.float32(1.0) - np.abs(u - np.float32(i)), np.float32(0.0))  # tent weights
+        if not wi.any():
+            continue
+        src = img * wi
+        out += cv2.GaussianBlur(src, (0, 0), i * _EQ_STEP, borderType=cv2.BORDER_REFLECT) if i else src
+    return out
+
+
+@dataclass
+class _Slice:
+    """What the registration needs of one slice, computed once per slice."""
+
+    norm: np.ndarray  # linear light at the working size / its local mean
+    rep: np.ndarray  # registration image (band-pass, envelope-normalised) at the working size
+    rep_half: np.ndarray  # the same at half the working size (coarse level)
+    ladder: np.ndarray | None  # log band energies at half size (blur equalisation, depth index)
+    contrast: float  # std of the heavily low-passed normalised image (contrast match)
+    phase: np.ndarray  # image for phase correlation (<= 256 px)
+
+
+def _prepare(lin: np.ndarray, *, sn: float, band, envelope: float, floor: float, ladder_levels: int,
+             window: float) -> _Slice:
+    norm = _normalised(lin, sn)
+    rep = _representation(norm, band, envelope, floor)
+    h, w = norm.shape
+    hh, hw = max(8, round(h / 2)), max(8, round(w / 2))
+    norm_half = cv2.resize(norm, (hw, hh), interpolation=cv2.INTER_AREA)
+    rep_half = _representation(norm_half, band, envelope, floor)
+    lad = _ladder(norm, ladder_levels, _EQ_STEP, window) if ladder_levels else None
+    contrast = float(cv2.GaussianBlur(norm_half, (0, 0), 8.0).std())  # a scale the defocus hardly changes
+    f = min(1.0, 256.0 / max(h, w))
+    small = _resize(np.log(lin + np.float32(1e-3 * max(float(lin.mean()), 1e-30))), f)
+    return _Slice(norm, rep, rep_half, lad, contrast, small)
+
+
+def _equalised_pair(sa: _Slice, sb: _Slice, m, *, window: float):
+    """Blur the sharper of two slices, locally, to the other's sharpness (linear light).
+
+    Why: between two slices with different defocus, any intensity-based fit is biased towards
+    the scale that shrinks the blurrier image, since shrinking sharpens it.  Where one image is
+    sharper (band energy of the ladders, compared on ``a``'s grid at half size) it is blurred in
+    scatter form until the energies agree; both then carry the same local blur.  This is done on
+    linear light: defocus blurs light, so in linear light the blurred slice *is* the sharp one
+    blurred further, while a log or display encoding of a blurred highlight or edge is not the
+    encoding of its sharp version blurred (measured: the simulator's screw registered on the
+    tone-mapped slices reads 0.24 % of scale per slice where there is none).  ``m`` maps ``a``'s
+    grid to ``b``'s.  Returns the two blurred normalised images.
+    """
+    lad_a, lad_b = sa.ladder, sb.ladder
+    hh, hw = lad_a.shape[1:]
+    h, w = sa.norm.shape
+    fx, fy = hw / w, hh / h
+    mh = _rescale(m, fx, fy)
+    # contrast match (a gamma or tone curve differing between slices scales the band energies)
+    gain2 = np.float32(2.0 * math.log(sa.contrast / sb.contrast)) if sa.contrast > 0 and sb.contrast > 0 else 0.0
+    lbw = np.empty_like(lad_b)
+    for i in range(lad_b.shape[0]):
+        lbw[i] = cv2.warpAffine(lad_b[i], mh, (hw, hh), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                borderMode=cv2.BORDER_REPLICATE)
+    lbw += gain2
+    step = _EQ_STEP
+    win = 0.5 * window
+    sig_a = cv2.GaussianBlur(_blur_from_ladder(lad_a, lbw[0], step), (0, 0), win)
+    sig_bg = cv2.GaussianBlur(_blur_from_ladder(lbw, lad_a[0], step), (0, 0), win)
+    # back to the working grid (the blurs are already in its pixels)
+    sig_a = cv2.resize(sig_a, (w, h), interpolation=cv2.INTER_LINEAR)
+    sig_bg = cv2.resize(sig_bg, (w, h), interpolation=cv2.INTER_LINEAR)
+    # b's blur map onto b's own grid: out(u) = sig_bg(m^-1 u)
+    sig_b = cv2.warpAffine(sig_bg, np.asarray(m, np.float64), (w, h), flags=cv2.INTER_LINEAR,
+                           borderMode=cv2.BORDER_REPLICATE)
+    return _scatter_blur(sa.norm, sig_a), _scatter_blur(sb.norm, sig_b)
+
+
+# ----------------------------------------------------------------------------------------------
+# Gauss-Newton (Lucas-Kanade) registration of two registration images
+
+
+def _model_fields(model: str, X: np.ndarray, Y: np.ndarray):
+    """Displacement fields of the model's parameters (centred coordinates ``X, Y``)."""
+    one, zero = None, None
+    if model == "translation":
+        return [(one, zero), (zero, one)]
+    if model == "euclidean":
+        return [(one, zero), (zero, one), (-Y, X)]
+    if model == "scale":
+        return [(one, zero), (zero, one), (X, Y)]
+    if model == "similarity":
+        return [(one, zero), (zero, one), (X, Y), (-Y, X)]
+    return [(one, zero), (zero, one), (X, zero), (Y, zero), (zero, X), (zero, Y)]
+
+
+def _increment(model: str, d, c) -> np.ndarray:
+    """The 2 x 3 increment ``u(x) = dt + D (x - c)`` of parameter step ``d``."""
+    dt = np.array(d[:2], np.float64)
+    if model == "translation":
+        D = np.zeros((2, 2))
+    elif model == "euclidean":
+        D = np.array([[0.0, -d[2]], [d[2], 0.0]])
+    elif model == "scale":
+        D = np.array([[d[2], 0.0], [0.0, d[2]]])
+    elif model == "similarity":
+        D = np.array([[d[2], -d[3]], [d[3], d[2]]])
+    else:
+        D = np.array([[d[2], d[3]], [d[4], d[5]]])
+    return np.concatenate([D, (dt - D @ c)[:, None]], axis=1)
+
+
+def _grad(img: np.ndarray):
+    return (cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=1, scale=0.5),
+            cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=1, scale=0.5))
+
+
+def _lk(a: np.ndarray, b: np.ndarray, m0, *, model: str = "similarity", weight=None, iterations: int = 30,
+        tol: float = 2e-2, interpolation=cv2.INTER_LANCZOS4, robust: float = 0.0, border: int = 4):
+    """Weighted Gauss-Newton fit of ``b(M x) ~ g a(x)`` (forward-additive, ESM gradient).
+
+    Minimises ``sum_x w(x) (a(x) - g b(M x))^2`` over the motion model and a gain ``g``; the
+    Jacobian uses the mean of the template and warped gradients (efficient second-order
+    minimisation, Benhimane & Malis 2004), which also makes the fit symmetric in the two images.
+    ``b`` is resampled with Lanczos-4: OpenCV's bicubic warp biases a 512 px similarity fit by
+    0.05-0.1 px at the corners (measured on a slice registered to a warped copy of itself),
+    Lanczos by 0.005 px.  ``robust`` > 0 adds Cauchy weights on the locally averaged squared
+    residual (``1 / (1 + r2 / (robust^2 median r2))``) after the first iteration.
+
+    Returns ``(M, info)``: ``info`` has ``cc`` (weighted correlation of ``a`` and the warped
+    ``b``), ``iterations``, ``cov`` (parameter covariance ``H^-1 s^2``) and ``converged``.
+    """
+    h, w = a.shape
+    c = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
+    X = (np.arange(w, dtype=np.float32) - np.float32(c[0]))[None, :].repeat(h, 0)
+    Y = (np.arange(h, dtype=np.float32) - np.float32(c[1]))[:, None].repeat(w, 1)
+    fields = _model_fields(model, X, Y)
+    n = len(fields)
+    base = np.zeros((h, w), np.float32)
+    if min(h, w) > 4 * border:
+        base[border:h - border, border:w - border] = 1.0
+    else:
+        base[:] = 1.0
+    if weight is not None:
+        base *= np.asarray(weight, np.float32)
+    gxa, gya = _grad(a)
+    m = np.asarray(m0, np.float64).copy()
+    g = 1.0
+    info = {"cc": None, "iterations": 0, "cov": None, "converged": False}
+    corners = np.array([[0, 0, 1], [w - 1, 0, 1], [0, h - 1, 1], [w - 1, h - 1, 1]], np.float64).T
+    rw = None
+    ones = np.ones((h, w), np.float32)
+    J = np.empty((n + 1, h, w), np.float32)
+    lanczos = int(interpolation) == cv2.INTER_LANCZOS4
+    fast = lanczos  # first iterations with the bicubic warp (4 x cheaper), the last ones with Lanczos
+    for it in range(int(iterations)):
+        flag = cv2.INTER_CUBIC if fast else int(interpolation)
+        bw = cv2.warpAffine(b, m, (w, h), flags=flag | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REFLECT)
+        valid = cv2.warpAffine(ones, m, (w, h), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+                               borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        wt = base * valid
+        gxb, gyb = _grad(bw)
+        gx = 0.5 * (gxa + g * gxb)
+        gy = 0.5 * (gya + g * gyb)
+        r = a - np.float32(g) * bw
+        if robust > 0 and 1 <= it <= _ROBUST_UPDATES:
+            rs = cv2.GaussianBlur(r * r, (0, 0), 2.0)
+            sel = wt[::2, ::2] > 0
+            scale = float(np.median(rs[::2, ::2][sel])) if sel.any() else 0.0
+            rw = 1.0 / (1.0 + rs / np.float32(robust * robust * scale)) if scale > 0 else None
+        if robust > 0 and it >= 1 and rw is not None:
+            wt = wt * rw
+        for i, (fx_, fy_) in enumerate(fields):
+            if i == 0:
+                J[0] = gx
+            elif i == 1:
+                J[1] = gy
+            elif fy_ is None:
+                np.multiply(gx, fx_, out=J[i])
+            elif fx_ is None:
+                np.multiply(gy, fy_, out=J[i])
+            else:
+                np.multiply(gx, fx_, out=J[i])
+                J[i] += gy * fy_
+        J[n] = bw
+        Jf = J.reshape(n + 1, -1)
+        Jw = Jf * wt.reshape(1, -1)
+        H = (Jw @ Jf.T).astype(np.float64)
+        e = (Jw @ r.reshape(-1)).astype(np.float64)
+        try:
+            d = np.linalg.solve(H, e)
+        except np.linalg.LinAlgError as err:
+            raise ValueError("singular normal equations (no structure to register)") from err
+        if not np.all(np.isfinite(d)):
+            raise ValueError("non-finite update")
+        inc = _increment(model, d[:n], c)
+        m = m + inc
+        g += float(d[n])
+        info["iterations"] = it + 1
+        step = float(np.sqrt(((inc @ corners) ** 2).sum(axis=0)).max())
+        if fast:
+            fast = step > _LANCZOS_FROM
+            continue
+        if step < tol:
+            info["converged"] = True
+            break
+    wsum = float(wt.sum(dtype=np.float64))
+    if wsum > 0:
+        s2 = float((wt * r * r).sum(dtype=np.float64)) / wsum
+        try:
+            info["cov"] = np.linalg.inv(H) * s2
+        except np.linalg.LinAlgError:
+            info["cov"] = None
+        aa = float((wt * a * a).sum(dtype=np.float64))
+        bb = float((wt * bw * bw).sum(dtype=np.float64))
+        ab = float((wt * a * bw).sum(dtype=np.float64))
+        info["cc"] = ab / math.sqrt(aa * bb) if aa > 0 and bb > 0 else 0.0
+    return m, info
+
+
+def _phase_shift(template: np.ndarray, moving: np.ndarray):
+    """Translation ``d`` (x, y) with ``moving(x + d) ~ template(x)``, and the correlation peak.
+
+    Phase correlation (``hdr.md`` 4.1, :func:`cv2.phaseCorrelate`) of the Hann-windowed,
+    mean-free gradient magnitudes: defocus and exposure differ between the two images, and the
+    gradient magnitude and the spectral whitening remove both offsets and gains.  The peak
+    height is returned as the response (1 for a pure shift, ~0.05 for unrelated images).  It
+    only initialises the Gauss-Newton fit, so OpenCV's 5 x 5 centroid is precise enough (and
+    25 x faster than the upsampled DFT).
+    """
+    h, w = template.shape
+    if min(h, w) < 8:
+        return np.zeros(2), 0.0
+    win = cv2.createHanningWindow((w, h), cv2.CV_32F)
+    ga = _gradient_magnitude(np.ascontiguousarray(template, np.float32))
+    gb = _gradient_magnitude(np.ascontiguousarray(moving, np.float32))
+    ga = ga - np.float32(ga.mean())
+    gb = gb - np.float32(gb.mean())
+    if not (np.abs(ga).max() > 0 and np.abs(gb).max() > 0):
+        return np.zeros(2), 0.0  # an image without structure: no shift can be measured
+    (dx, dy), response = cv2.phaseCorrelate(gb.astype(np.float64), ga.astype(np.float64), win.astype(np.float64))
+    # phaseCorrelate(src1, src2) returns the shift of src2 relative to src1: template(x) = moving(x + d)
+    return np.array([-float(dx), -float(dy)]), float(response)
+
+
+# ----------------------------------------------------------------------------------------------
+# where defocus does not move the texture: a rough depth index and the flat regions
+
+
+def _depth_index(slices, maps_small, shape_small) -> np.ndarray:
+    """Rough depth (fractional slice index) on the reference grid, at the size of ``Slice.phase``.
+
+    Focus measure: ``G_2 * (Laplacian(G_0.5 * log L))^2`` of each slice's small log image,
+    carried onto the reference grid with the rough maps; argmax over the slices with a
+    parabolic sub-slice step in log energy.
+    """
+    sh_, sw_ = shape_small
+    p = len(slices)
+    e = np.empty((p, sh_, sw_), np.float32)
+    for k, s in enumerate(slices):
+        lap = cv2.Laplacian(cv2.GaussianBlur(s.phase, (0, 0), 0.5), cv2.CV_32F)
+        fm = np.log(cv2.GaussianBlur(lap * lap, (0, 0), 2.0) + np.float32(1e-12))
+        e[k] = cv2.warpAffine(fm, maps_small[k], (sw_, sh_), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                              borderMode=cv2.BORDER_REPLICATE)
+    k0 = np.argmax(e, axis=0)
+    if p < 3:
+        return k0.astype(np.float32)
+    km = np.clip(k0 - 1, 0, p - 1)
+    kp = np.clip(k0 + 1, 0, p - 1)
+    l0 = np.take_along_axis(e, k0[None], 0)[0]
+    lm = np.take_along_axis(e, km[None], 0)[0]
+    lp = np.take_along_axis(e, kp[None], 0)[0]
+    den = lm - 2.0 * l0 + lp
+    inner = (k0 > 0) & (k0 < p - 1) & (den < 0)
+    off = np.where(inner, 0.5 * (lm - lp) / np.where(inner, den, -1.0), 0.0)
+    return (k0 + np.clip(off, -0.5, 0.5)).astype(np.float32)
+
+
+def _flat_weight(depth_half: np.ndarray, slope: float, smooth: float, half: float) -> np.ndarray:
+    """``1 / (1 + (|grad depth| / slope)^2)`` with the gradient in slices per working-grid pixel.
+
+    ``depth_half`` is on a grid ``half`` times coarser than the working one; ``smooth`` (working
+    px) is the Gaussian applied to it (after a 5 x 5 median) and to the gradient magnitude.
+
+    Where the surface is inclined the defocus changes across the texture, and a texture whose
+    blur varies is displaced between slices (by the gather-form defocus of Pertuz's simulator,
+    ``focus_measures.md`` 5.1, and by the changing aperture weighting of real optics): neighbour
+    registration there reads the displacement as scale.  On flat parts the blur is uniform and
+    equalisation makes the two slices agree exactly.
+    """
+    d = cv2.medianBlur(np.ascontiguousarray(depth_half, np.float32), 5)
+    s = max(0.5, smooth / half)  # px of the half-size grid
+    d = cv2.GaussianBlur(d, (0, 0), s)
+    gx = cv2.Sobel(d, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
+    gy = cv2.Sobel(d, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
+    g = cv2.GaussianBlur(cv2.magnitude(gx, gy), (0, 0), s) * np.float32(1.0 / half)  # slices per working px
+    return (1.0 / (1.0 + (g / np.float32(slope)) ** 2)).astype(np.float32)
+
+
+# ----------------------------------------------------------------------------------------------
+# smooth magnification and rotation across the stack
+
+
+def _similarity_parts(m):
+    a = np.asarray(m, np.float64)[:, :2]
+    p = 0.5 * (a[0, 0] + a[1, 1])
+    q = 0.5 * (a[1, 0] - a[0, 1])
+    return math.log(math.hypot(p, q)), math.atan2(q, p)
+
+
+def _fit_steps(pair_mats, variances, ref, degree, centre, model, notes, tolerance: float = 7e-4,
+               significance: float = 25.0):
+    """Replace the pairs' scale (and rotation) by a weighted polynomial fit over the stack.
+
+    ``log s(k)`` and ``theta(k)`` of slice ``k`` relative to the reference are modelled as
+    ``sum_{j=1..degree} c_j (k - ref)^j``; every registered pair ``(a, b)`` measures the
+    difference ``f(b) - f(a)``, weighted by the inverse variance of its Gauss-Newton estimate.
+    Degree 1 is a constant magnification ratio per slice step, what a non-telecentric objective
+    gives for equally spaced slices (magnification ~ 1 / object distance; ``hdr.md`` 4.2: "fit
+    scale(k) with a low-order polynomial").  The fit carries the well-determined pairs over the
+    ill-determined ones and averages the defocus bias of single pairs (on the simulator's dome
+    up to 6e-4 in log scale per step, of one sign over several steps).
+
+    A pair whose scale departs from the fit by more than ``tolerance`` (log scale per slice
+    step; 7e-4 moves a point 300 px from the centre by 0.2 px) *and* by more than
+    ``significance`` times its own standard error keeps its own scale and is left out of the fit
+    (iteratively): such a departure is real -- the hand-focused pcb_focus_stack has steps from
+    0.36 % to 0.99 % (departures of 63 to 250 standard errors), which a constant ratio would
+    misplace by up to 5e-3 (SSIM of its fusion 0.83 instead of 0.94).  The Gauss-Newton standard
+    error ignores the defocus bias, so the factor is large: the simulator's dome has pairs off by
+    up to 13 standard errors (1e-3 per step, at the top slices, where the sharp structure is a
+    specular highlight).  The rotation has no such exception: a focus drive does not
+    turn the image from one slice to the next, and a single pair's rotation is its least
+    determined parameter (9e-4 rad off on the simulator's dome at 384 x 288).  The pair's
+    translation is kept by keeping the image of the ``centre``.
+    """
+    ks = [b for b in pair_mats if variances.get(b) is not None]
+    fit_rot = model in ("similarity", "euclidean")
+    fit_scale = model in ("similarity", "scale")
+    if len(ks) < degree + 1 or not (fit_rot or fit_scale):
+        return pair_mats
+    basis = {b: np.array([(b - ref) ** j - (pair_mats[b][0] - ref) ** j for j in range(1, degree + 1)], np.float64)
+             for b in pair_mats}
+    parts = {b: _similarity_parts(pair_mats[b][1]) for b in pair_mats}
+
+    def robust_fit(which, var_i, tol):
+        keep = list(ks)
+        coef = None
+        for _ in range(len(ks)):
+            if len(keep) < degree + 1:
+                return None, set()
+            A = np.array([basis[b] for b in keep])
+            y = np.array([parts[b][which] for b in keep])
+            sw = np.sqrt(np.array([1.0 / max(variances[b][var_i], 1e-16) for b in keep]))
+            coef = np.linalg.lstsq(A * sw[:, None], y * sw, rcond=None)[0]
+            new = [b for b in ks if abs(parts[b][which] - basis[b] @ coef)
+                   <= max(tol * abs(b - pair_mats[b][0]), significance * math.sqrt(variances[b][var_i]))]
+            if new == keep:
+                break
+            keep = new
+        return coef, set(keep)
+
+    cs, keep_s = robust_fit(0, 0, tolerance) if fit_scale else (None, set())
+    ct, keep_t = robust_fit(1, 1, math.inf) if fit_rot else (None, set())
+    out = dict(pair_mats)
+    c = np.asarray(centre, np.float64)
+    for b, (a, m) in pair_mats.items():
+        l0, t0 = parts[b]
+        inside = b not in variances  # pairs without an estimate of their own (fallbacks) take the fit
+        l1 = float(basis[b] @ cs) if cs is not None and (b in keep_s or inside) else l0
+        t1 = float(basis[b] @ ct) if ct is not None and (b in keep_t or inside) else t0
+        s1 = math.exp(l1)
+        bmat = s1 * np.array([[math.cos(t1), -math.sin(t1)], [math.sin(t1), math.cos(t1)]])
+        m = np.asarray(m, np.float64).copy()
+        m[:, 2] = m[:, 2] + (m[:, :2] - bmat) @ c
+        m[:, :2] = bmat
+        out[b] = (a, m)
+    if cs is not None:
+        own = sorted(set(ks) - keep_s)
+        notes.append(f"scale per slice step fitted: {math.exp(cs[0]):.6f}"
+                     + ("" if degree == 1 else f" (degree {degree}: {np.round(cs, 8).tolist()})")
+                     + (f"; slices {own} keep their own scale (beyond the fit by more than {tolerance:g})" if own else ""))
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# pair registration
+
+
+_LK_ITER_COARSE = 12
+_LANCZOS_FROM = 0.05  # px: the fine fit switches from the bicubic to the Lanczos warp below this step
+_ROBUST_UPDATES = 2  # iterations that recompute the Cauchy weights (then frozen: IRLS that keeps
+# re-weighting a near-converged fit only oscillates)
+_MIN_CC = 0.2  # a pair whose registration images correlate less than this did not register
+
+
+def _coarse_pair(sa: _Slice, sb: _Slice, *, model: str, coarse: bool = True):
+    """First estimate of the map from slice ``a``'s working grid to slice ``b``'s.
+
+    Phase correlation (translation, <= 256 px), then Gauss-Newton on the half-size registration
+    images (bicubic; the band-pass there is twice as wide, so the capture range is too).
+    Raises ValueError when the estimate is implausible.
+    """
+    h, w = sa.rep.shape
+    centre = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
+    d, response = _phase_shift(sa.phase, sb.phase)
+    d = d / np.array([sa.phase.shape[1] / w, sa.phase.shape[0] / h])
+    info = {"method": "lk", "cc": None, "phase_shift": d, "phase_response": response, "note": ""}
+    m = np.array([[1.0, 0.0, d[0]], [0.0, 1.0, d[1]]])
+    if coarse:
+        hh, hw = sa.rep_half.shape
+        fx, fy = hw / w, hh / h
+        mc, lk = _lk(sa.rep_half, sb.rep_half, _rescale(m, fx, fy), model=model, iterations=_LK_ITER_COARSE,
+                     tol=1e-2, interpolation=cv2.INTER_CUBIC)
+        m = _rescale(mc, 1.0 / fx, 1.0 / fy)
+        if lk["cc"] is None or lk["cc"] < _MIN_CC:
+            raise ValueError(f"the registration images do not correlate (cc {lk['cc'] or 0.0:.3f})")
+    why = _implausible(m, model, d if response >= _MIN_PHASE_RESPONSE else None, centre)
+    if why:
+        raise ValueError(f"implausible first estimate: {why}")
+    return m, info
+
+
+def _fine_pair(sa: _Slice, sb: _Slice, m, *, model: str, equalise: bool, window: float, iterations: int,
+               robust: float, weight=None, check=None):
+    """Refine ``m`` on the blur-equalised registration images at the working size (Lanczos),
+    weighted by ``weight`` (on ``a``'s grid).  Raises ValueError when the fit fails."""
+    h, w = sa.rep.shape
+    centre = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
+    if equalise and sa.ladder is not None and sb.ladder is not None:
+        ea, eb = _equalised_pair(sa, sb, m, window=window)
+        ra, rb = _representation(ea), _representation(eb)
+    else:
+        ra, rb = sa.rep, sb.rep
+    m, lk = _lk(ra, rb, m, model=model, weight=weight, iterations=iterations, robust=robust)
+    why = _implausible(m, model, check, centre)
+    if why:
+        raise ValueError(f"implausible transform: {why}")
+    if lk["cc"] is not None and lk["cc"] < _MIN_CC:
+        raise ValueError(f"the registered images do not correlate (cc {lk['cc']:.3f})")
+    return m, lk
+
+
+# ----------------------------------------------------------------------------------------------
+# stack alignment
+
+
+def _pmap(fn, items, workers):
+    """``[fn(x) for x in items]``, on a thread pool when ``workers`` > 1 (OpenCV and the large numpy
+    operations release the GIL)."""
+    items = list(items)
+    if workers <= 1 or len(items) < 2:
+        return [fn(x) for x in items]
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=workers) as ex:
+        return list(ex.map(fn, items))
+
+
+def _workers(workers) -> int:
+    if workers is None:
+        import os
+
+        return max(1, min(4, os.cpu_count() or 1))
+    return max(1, int(workers))
+
+
+def _linear_stack(images, linear, domain, f):
+    """Linear-light grey slices at the working size (and the domain used)."""
+    src = images if linear is None else linear
+    dom = "linear" if linear is not None and domain == "auto" else domain
+    if dom == "auto":
+        dom = _domain_of([_grey(x) for x in src])
+    return [_resize(_to_linear(_grey(x), dom), f) for x in src], dom
+
+
+def _slice_options(max_blur: float):
+    levels = int(math.ceil(float(max_blur) / _EQ_STEP))
+    return dict(sn=_NORM_SIGMA, band=_BAND, envelope=_ENVELOPE, floor=_FLOOR, ladder_levels=levels,
+                window=_WINDOW)
+
+
+_NORM_SIGMA = 16.0  # px: local mean that normalises linear light
+_BAND = (1.0, 3.0)  # px: band-pass of the registration images
+_ENVELOPE = 3.0  # px: local amplitude normalisation
+_FLOOR = 2.0  # noise floor of the amplitude normalisation, in median local energies
+_WINDOW = 6.0  # px: window of the band energies that drive the blur equalisation
+_FLAT_SMOOTH = 6.0  # px: smoothing of the rough depth before its gradient
+_COVERAGE_MARGIN = 3  # px eroded off the rough coverage before it weights the fine fit
+
+
+def estimate_alignment(
+    images,
     *,
     model: str = "similarity",
-    ecc_iterations: int = 50,
-    ecc_eps: float = 1e-6,
-    smooth: float = 1.0,
+    reference: int | None = None,
+    max_size: int = 512,
+    linear=None,
+    domain: str = "auto",
+    iterations: int = 10,
     equalise: bool = True,
-    max_blur: float = 8.0,
-    coarse: bool = True,
-    polish: bool = True,
-):
-    """Affine map from ``template``'s pixel grid to ``moving``'s: ``moving(M x) ~ template(x)``.
-
-    Phase correlation of the gradient magnitudes gives the shift; ECC refines the chosen model
-    at a coarse level (longer side <= 256 px; on small images a first full-size pass); the two
-    images are then blur-equalised (:func:`_equalise_blur`) and ECC runs at full size (see the
-    module notes).
+    max_blur: float = 3.0,
+    flat_slope: float | None = 0.02,
+    scale_degree: int | None = 1,
+    robust: float = 2.0,
+    brightness: bool | str = "auto",
+    workers: int | None = None,
+) -> Alignment:
+    """Register every slice of a focal stack onto the reference slice's grid.
 
     Parameters
     ----------
-    template, moving : (H, W) float arrays
-        Two grey images of the same size (exposure-independent: tone-mapped or log radiance).
-    model : {"translation", "euclidean", "scale", "similarity", "affine"}
-    ecc_iterations : int
-        Iterations of the full-size ECC (the first passes run half as many).
-    ecc_eps : float
-        ECC stops when the correlation coefficient changes by less than this.
-    smooth : float
-        Gaussian pre-filter of ECC (standard deviation, pixels of the working resolution;
-        applied border-safely, see ``_ecc``).
+    images : (P, H, W) array or sequence of P images
+        One grey image per slice (colour ``(H, W, 3)`` is converted to luminance): the frames of
+        an exposure bracket share the slice's transform.  Used for the registration unless
+        ``linear`` is given, and for the brightness gains.
+    model : {"similarity", "scale", "translation", "euclidean", "affine"}
+        Motion model of each neighbour pair (see :data:`MODELS`).  "similarity" handles the
+        magnification change with focus plus drift (and a residual rotation).
+    reference : int, optional
+        Reference slice, default ``P // 2`` (``formats.md``).
+    max_size : int
+        Registration runs on images downsampled (``INTER_AREA``) to at most this many pixels
+        along the longer side; the maps are converted back to full resolution.
+    linear : (P, H, W[, 3]) array, optional
+        The same slices in linear light (HDR radiance; colour is reduced to luminance).  The
+        registration then runs on these (recommended: defocus blurs light, see the module notes).
+    domain : {"auto", "display", "linear", "log"}
+        Intensity encoding of ``images`` when ``linear`` is not given: "display" (sRGB-like,
+        integer or float in [0, 1]) is linearised by the sRGB curve, "log" by ``exp``; "auto"
+        guesses (:func:`_domain_of`).
+    iterations : int
+        Gauss-Newton iterations of the fine level (it stops earlier when the corners move by
+        less than 0.002 px).
     equalise : bool
-        Equalise the local defocus blur of the two images before the final ECC.
+        Equalise the local defocus blur of each pair before the fine fit.
     max_blur : float
-        Largest extra blur (px) the equalisation applies.
-    coarse : bool
-        Run the coarse ECC level first (images larger than 512 px).
-    polish : bool
-        After projecting the affine ECC onto "similarity" / "scale", re-fit the translation by
-        a translation-only ECC with the linear part fixed.
+        Largest extra blur (px at the working size) the equalisation applies.
+    flat_slope : float or None
+        Weight of a pixel in the fine fit ``1 / (1 + (|grad depth| / flat_slope)^2)``, the depth
+        (in slices per pixel of the working size) from a rough focus measure of the coarsely
+        aligned stack; None: uniform weights.
+    scale_degree : int or None
+        Replace the per-pair scale and rotation by a weighted polynomial of this degree in the
+        slice index (:func:`_fit_steps`; 1 = a constant magnification ratio per slice step);
+        None: keep each pair's own.
+    robust : float
+        Cauchy weight scale of the fine fit (in robust residual units, 0 = plain least squares).
+    brightness : bool or "auto"
+        Fit :attr:`Alignment.gain` on ``images`` (:func:`normalise_brightness`).  "auto": only
+        when every value is >= 0 (a gain is meaningless on log radiance).
+    workers : int, optional
+        Threads (default: the CPU count, at most 4).
+
+    Returns
+    -------
+    Alignment
+
+    Notes
+    -----
+    Pairs that cannot be registered fall back to the phase-correlation shift, listed in
+    ``Alignment.notes`` and reported by an :class:`AlignmentWarning`.
+    """
+    if model not in MODELS:
+        raise ValueError(f"model must be one of {MODELS}, not {model!r}")
+    p = len(images)
+    if p < 1:
+        raise ValueError("no images")
+    ref = p // 2 if reference is None else int(reference)
+    if not 0 <= ref < p:
+        raise ValueError(f"reference {ref} outside 0..{p - 1}")
+    if linear is not None and len(linear) != p:
+        raise ValueError(f"linear has {len(linear)} slices, images {p}")
+    grey0 = _grey(images[0])
+    h, w = grey0.shape
+    nonneg = True
+    for k in range(p):
+        g = grey0 if k == 0 else _grey(images[k])
+        if g.shape != (h, w):
+            raise ValueError(f"slice {k} has shape {g.shape}, expected {(h, w)}")
+        if not np.all(np.isfinite(g)):
+            raise ValueError(f"slice {k} has non-finite values")
+        nonneg = nonneg and float(g.min()) >= 0.0
+        if linear is not None:
+            lg = _grey(linear[k])
+            if lg.shape != (h, w):
+                raise ValueError(f"linear slice {k} has shape {lg.shape}, expected {(h, w)}")
+            if not np.all(np.isfinite(lg)):
+                raise ValueError(f"linear slice {k} has non-finite values")
+    nw = _workers(workers)
+    f = min(1.0, float(max_size) / max(h, w))
+    lins, dom = _linear_stack(images, linear, domain, f)
+    norm = float(np.mean(lins[ref]))
+    norm = norm if norm > 0 else 1.0
+    opts = _slice_options(max_blur if equalise else 0.0)
+    if not equalise:
+        opts["ladder_levels"] = 0
+    slices = _pmap(lambda x: _prepare(x / np.float32(norm), **opts), lins, nw)
+    sh, sw = slices[0].rep.shape
+    centre_w = np.array([(sw - 1) / 2.0, (sh - 1) / 2.0])
+
+    # 1. coarse chain (phase correlation + half-size Gauss-Newton), with fallbacks
+    order = [(k - 1, k) for k in range(ref + 1, p)] + [(k + 1, k) for k in range(ref - 1, -1, -1)]
+
+    def coarse(ab):
+        try:
+            m, info = _coarse_pair(slices[ab[0]], slices[ab[1]], model=model)
+            return m, info, ""
+        except (cv2.error, ValueError, np.linalg.LinAlgError) as err:
+            return None, None, _short(err)
+
+    first = dict(zip(order, _pmap(coarse, order, nw)))
+    pair_mats: dict[int, tuple[int, np.ndarray]] = {}
+    pairs: dict[int, dict] = {}
+    notes: list[str] = []
+    ok = {ref: True}
+    for a, b in order:
+        m, info, err = first[(a, b)]
+        used = a
+        if m is None:
+            d, resp = _phase_shift(slices[a].phase, slices[b].phase)
+            d = d / np.array([slices[a].phase.shape[1] / sw, slices[a].phase.shape[0] / sh])
+            info = {"method": "phase", "cc": None, "phase_shift": d, "phase_response": resp,
+                    "note": f"registration failed ({err}); phase-correlation shift used"}
+            m = np.array([[1.0, 0.0, d[0]], [0.0, 1.0, d[1]]])
+            a2 = 2 * a - b  # the neighbour may be the bad slice (blank, out of the field): skip over it
+            if a != ref and 0 <= a2 < p and ok.get(a2, False):
+                m2, info2, _ = coarse((a2, b))
+                if m2 is not None:
+                    info2["note"] = f"registered to slice {a2}: registration failed with slice {a}"
+                    m, info, used = m2, info2, a2
+            if info["method"] != "lk" and resp < _MIN_PHASE_RESPONSE:
+                m = np.eye(2, 3)
+                info["note"] += (f"; phase correlation inconclusive (response {resp:.3f}), "
+                                 "slice taken as registered to its neighbour")
+        ok[b] = info["method"] == "lk"
+        pair_mats[b] = (used, m)
+        pairs[b] = {"slice": b, "neighbour": used, **info}
+
+    def chain(mats):
+        comp = np.zeros((p, 2, 3))
+        comp[ref] = np.eye(2, 3)
+        for _, bb in order:
+            used_, mm = mats[bb]
+            comp[bb] = _compose(mm, comp[used_])
+        return comp
+
+    comp = chain(pair_mats)
+
+    # 2. weights of the fine fit on the reference grid: coverage of every slice, flat regions
+    cov = coverage_mask(comp, (sh, sw)).astype(np.uint8)
+    if _COVERAGE_MARGIN and min(sh, sw) > 8 * _COVERAGE_MARGIN:
+        k_ = 2 * _COVERAGE_MARGIN + 1
+        cov = cv2.erode(cov, np.ones((k_, k_), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=0)
+    wref = cov.astype(np.float32)
+    if flat_slope is not None and p >= 3:
+        hh, hw = slices[0].phase.shape
+        fx, fy = hw / sw, hh / sh
+        depth = _depth_index(slices, [_rescale(c_, fx, fy) for c_ in comp], (hh, hw))
+        flat = _flat_weight(depth, float(flat_slope), _FLAT_SMOOTH, 1.0 / fx)
+        wref *= cv2.resize(flat, (sw, sh), interpolation=cv2.INTER_LINEAR)
+    if not wref.any():
+        wref = np.ones((sh, sw), np.float32)
+
+    # 3. fine fit of every registered pair on the equalised images, weighted
+    var_idx = {"similarity": (2, 3), "scale": (2, None), "euclidean": (None, 2)}.get(model)
+
+    def fine(b):
+        a, m = pair_mats[b]
+        wa = cv2.warpAffine(wref, comp[a], (sw, sh), flags=cv2.INTER_LINEAR)  # onto slice a's grid
+        if float(wa.mean()) < 0.02:
+            wa = None
+        info = pairs[b]
+        check = info["phase_shift"] if (info["phase_response"] or 0) >= _MIN_PHASE_RESPONSE and a == b - np.sign(
+            b - ref) else None
+        try:
+            return _fine_pair(slices[a], slices[b], m, model=model, equalise=equalise, window=_WINDOW,
+                              iterations=iterations, robust=robust, weight=wa, check=check)
+        except (cv2.error, ValueError, np.linalg.LinAlgError) as err:
+            return None, _short(err)
+
+    todo = [b for _, b in order if pairs[b]["method"] == "lk"]
+    variances = {}
+    for b, (m, lk) in zip(todo, _pmap(fine, todo, nw)):
+        if m is None:
+            pairs[b]["note"] = f"fine registration failed ({lk}); coarse estimate kept"
+            continue
+        pair_mats[b] = (pair_mats[b][0], m)
+        pairs[b]["cc"] = lk["cc"]
+        cv_ = lk["cov"]
+        if var_idx is not None and cv_ is not None:
+            variances[b] = tuple(float(cv_[i, i]) if i is not None else 1.0 for i in var_idx)
+    for b in [b for _, b in order]:
+        if pairs[b]["note"]:
+            msg = f"slice {b} -> {pairs[b]['neighbour']}: {pairs[b]['note']}"
+            notes.append(msg)
+            warnings.warn(msg, AlignmentWarning, stacklevel=2)
+    fit_notes: list[str] = []
+    if scale_degree is not None and model in ("similarity", "scale", "euclidean"):
+        pair_mats = _fit_steps(pair_mats, variances, ref, int(scale_degree), centre_w, model, fit_notes)
+
+    composed = chain(pair_mats)
+    if (sh, sw) != (h, w):
+        for k in range(p):
+            if k != ref:
+                composed[k] = _rescale(composed[k], w / sw, h / sh)
+    composed[ref] = np.eye(2, 3)
+    centre = np.array([(w - 1) / 2.0, (h - 1) / 2.0, 1.0])
+    scale = np.array([_scale_of(m) for m in composed])
+    shift = np.array([m @ centre - centre[:2] for m in composed])
+    al = Alignment(composed, ref, coverage_mask(composed, (h, w)), scale, shift, np.ones(p), model,
+                   [pairs[b] for _, b in order], notes, float(sw) / w)
+    al.fit = fit_notes[0] if fit_notes else ""
+    al.domain = dom
+    if brightness is True or (brightness == "auto" and nonneg):
+        al.gain = normalise_brightness(images, al, aligned=False, max_size=256)
+    return al
+
+
+def register_pair(template, moving, *, model: str = "similarity", equalise: bool = True, iterations: int = 10,
+                  domain: str = "auto", max_blur: float = 3.0, robust: float = 2.0):
+    """Affine map from ``template``'s pixel grid to ``moving``'s: ``moving(M x) ~ template(x)``.
+
+    The pair step of :func:`estimate_alignment` on two images (no depth weighting, no fit over a
+    stack): phase correlation, Gauss-Newton at half size, blur equalisation in linear light,
+    Gauss-Newton at full size (see the module notes).
+
+    Parameters
+    ----------
+    template, moving : (H, W) arrays
+        Two grey images of the same size, in the same ``domain`` (see :func:`estimate_alignment`).
+    model : {"translation", "euclidean", "scale", "similarity", "affine"}
+    equalise, iterations, domain, max_blur, robust :
+        As :func:`estimate_alignment`.
 
     Returns
     -------
     matrix : float64 (2, 3)
     info : dict
-        ``method`` ("ecc" or "phase"), ``ecc`` (correlation coefficient, None after a
-        fallback), ``phase_shift`` (x, y), ``phase_response``, ``note`` (why it fell back).
+        ``method`` ("lk" or "phase"), ``cc`` (correlation of the registration images after the
+        fit; None after a fallback), ``phase_shift`` (x, y), ``phase_response``, ``note`` (why it
+        fell back).
     """
     if model not in MODELS:
         raise ValueError(f"model must be one of {MODELS}, not {model!r}")
-    a = _standardise(_grey(template))
-    b = _standardise(_grey(moving))
-    if a.shape != b.shape:
-        raise ValueError(f"template {a.shape} and moving {b.shape} must have the same shape")
-    h, w = a.shape
-    centre = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
-    f = 1.0
-    while max(h, w) * f > 2 * _COARSE_SIZE:
-        f *= 0.5
-    # phase correlation at the coarse level: at full size the whitened spectrum of a large,
-    # noisy / JPEG-compressed pair is dominated by noise (pcb_focus_stack at 2048 px: a wrong peak)
-    ac, bc = (_resize(a, f), _resize(b, f)) if f < 1.0 else (a, b)
-    dc, response = _phase_shift(ac, bc)
-    d = dc / np.array([ac.shape[1] / w, ac.shape[0] / h])
-    init = np.array([[1.0, 0.0, d[0]], [0.0, 1.0, d[1]]])
-    info = {"method": "ecc", "ecc": None, "phase_shift": d, "phase_response": response, "note": ""}
-    motion = _ECC_MOTION[model]
-    sig = max(0.0, float(smooth))
-    half = max(10, int(ecc_iterations) // 2)
-    check = d if response >= _MIN_PHASE_RESPONSE else None
-    m = init
+    ta, tb = _grey(template), _grey(moving)
+    if ta.shape != tb.shape:
+        raise ValueError(f"template {ta.shape} and moving {tb.shape} must have the same shape")
+    dom = _domain_of([ta, tb]) if domain == "auto" else domain
+    la, lb = _to_linear(ta, dom), _to_linear(tb, dom)
+    norm = float(la.mean()) or 1.0
+    opts = _slice_options(max_blur if equalise else 0.0)
+    sa = _prepare(la / np.float32(norm), **opts)
+    sb = _prepare(lb / np.float32(norm), **opts)
     try:
-        # 1. first estimate: coarse level (large images) or a full-size pass (small ones)
-        if coarse and f < 1.0:
-            fx, fy = ac.shape[1] / w, ac.shape[0] / h
-            _, mc = _ecc(ac, bc, _rescale(m, fx, fy), motion, half, 1e-5, sig)
-            m = _project(_rescale(mc, 1.0 / fx, 1.0 / fy), model, centre)
-        elif equalise:
-            _, m = _ecc(a, b, m, motion, half, 1e-5, sig)
-            m = _project(m, model, centre)
-        why = _implausible(m, model, check, centre)
-        if why:
-            raise ValueError(f"implausible first estimate: {why}")
-        # 2. blur equalisation, full-size ECC, projection, translation polish
-        a2, b2 = _equalise_blur(a, b, m, max_blur=float(max_blur)) if equalise else (a, b)
-        cc, m = _ecc(a2, b2, m, motion, ecc_iterations, ecc_eps, sig)
-        if model in ("similarity", "scale"):
-            m = _project(m, model, centre)
-            if polish:
-                cc, m = _ecc(a2, b2, m, cv2.MOTION_TRANSLATION, half, ecc_eps, sig)
-        info["ecc"] = cc
-        why = _implausible(m, model, check, centre)
-        if why:
-            raise ValueError(f"implausible transform: {why}")
+        m, info = _coarse_pair(sa, sb, model=model)
+        m, lk = _fine_pair(sa, sb, m, model=model, equalise=equalise, window=_WINDOW, iterations=iterations,
+                           robust=robust)
+        info["cc"] = lk["cc"]
     except (cv2.error, ValueError, np.linalg.LinAlgError) as err:
-        msg = _short(err)
-        info.update(method="phase", ecc=None, note=f"ECC failed ({msg}); phase-correlation shift used")
-        m = init
+        d, resp = _phase_shift(sa.phase, sb.phase)
+        d = d / np.array([sa.phase.shape[1] / ta.shape[1], sa.phase.shape[0] / ta.shape[0]])
+        info = {"method": "phase", "cc": None, "phase_shift": d, "phase_response": resp,
+                "note": f"registration failed ({_short(err)}); phase-correlation shift used"}
+        m = np.array([[1.0, 0.0, d[0]], [0.0, 1.0, d[1]]])
     return np.asarray(m, np.float64), info
 
 
@@ -681,6 +1315,44 @@ def warp_slice(image, matrix, shape=None, *, border=cv2.BORDER_REFLECT, interpol
         if border == cv2.BORDER_CONSTANT:
             lo, hi = min(lo, border_value), max(hi, border_value)
         np.clip(out, lo, hi, out=out)
+    return out
+
+
+def unwarp_slice(image, matrix, shape=None, *, border=cv2.BORDER_REFLECT,
+                 interpolation=cv2.INTER_LINEAR) -> np.ndarray:
+    """The inverse of :func:`warp_slice`: an image on the reference grid onto slice ``k``'s own
+    grid, ``out(y) = image(M^-1 y)``.
+
+    Used for smooth layers (the z-smoothing correction of FS-LTMO's base,
+    :func:`hdrsff.tonemap.local.fs_ltmo_decompose`), so bilinear by default.  ``shape`` is the
+    slice's size (default the image's own).
+    """
+    img = np.ascontiguousarray(np.asarray(image, dtype=np.float32))
+    h, w = img.shape[:2] if shape is None else (int(shape[0]), int(shape[1]))
+    m = np.asarray(matrix, np.float64)[:2]
+    if np.allclose(m, np.eye(2, 3), atol=1e-12, rtol=0) and img.shape[:2] == (h, w):
+        return img
+    return cv2.warpAffine(img, m, (w, h), flags=int(interpolation), borderMode=int(border))
+
+
+def warp_volume(volume, alignment: "Alignment") -> np.ndarray:
+    """A focus volume measured on every slice's own grid, resampled onto the reference grid.
+
+    Measuring focus before resampling is the point: a focus measure aggregated over its window
+    is smooth, so bilinear resampling of it is harmless, whereas resampling the *images* at a
+    sub-pixel phase low-passes their texture by an amount that depends on the phase, which SFF
+    reads as defocus.  Measured on the simulator (dome, 512 x 384, 14 slices, noise-free, every
+    slice shifted by half a pixel, true maps): depth RMSE x2.03 that of the unshifted stack when
+    the images are warped (Lanczos-4) before the focus measure, x0.99 when the focus volume is.
+    Values stay >= 0 (bilinear of non-negative values).
+    """
+    vol = np.asarray(volume, dtype=np.float32)
+    if len(vol) != alignment.n_slices:
+        raise ValueError(f"volume has {len(vol)} slices, the alignment {alignment.n_slices}")
+    out = np.empty((len(vol),) + tuple(alignment.shape), np.float32)
+    for k in range(len(vol)):
+        out[k] = warp_slice(vol[k], alignment.matrices[k], alignment.shape, interpolation=cv2.INTER_LINEAR,
+                            clip=False)
     return out
 
 
@@ -805,177 +1477,3 @@ def normalise_brightness(images, alignment: Alignment | None = None, *, aligned:
             if math.isfinite(g) and g > 0:
                 gains[k] = g
     return gains
-
-
-# ----------------------------------------------------------------------------------------------
-# stack alignment
-
-
-def _fit_scale_steps(pair_mats, ref, degree, centre, notes):
-    """Replace outlying per-step scale factors by a robust polynomial fit in the slice index.
-
-    ``pair_mats[b] = (a, M)``: ``M`` maps slice ``a``'s grid to slice ``b``'s.  The log scale
-    per slice step, ``log(sqrt|det M|) / |b - a|``, is fitted by a polynomial of ``degree`` in
-    ``b - ref`` (iteratively, dropping points beyond 3.5 robust sigmas and at least 2e-4); a
-    dropped pair gets the fitted scale, its translation adjusted so that the image ``centre``
-    maps as before.
-    """
-    ks = np.array(sorted(pair_mats))
-    if ks.size < degree + 3:
-        return pair_mats
-    steps = np.array([abs(int(k) - int(pair_mats[k][0])) for k in ks], np.float64)
-    ls = np.array([math.log(_scale_of(pair_mats[k][1])) for k in ks]) / steps
-    x = (ks - ref).astype(np.float64)
-    keep = np.ones(ks.size, bool)
-    fit = np.zeros_like(ls)
-    for _ in range(5):
-        coef = np.polyfit(x[keep], ls[keep], degree)
-        fit = np.polyval(coef, x)
-        res = ls - fit
-        mad = 1.4826 * np.median(np.abs(res[keep] - np.median(res[keep])))
-        new = np.abs(res) <= max(3.5 * mad, 2e-4)
-        if np.array_equal(new, keep) or new.sum() < degree + 2:
-            break
-        keep = new
-    out = dict(pair_mats)
-    for k, l, fl, ok, st in zip(ks, ls, fit, keep, steps):
-        if ok:
-            continue
-        used, m = pair_mats[k]
-        m = np.asarray(m, np.float64).copy()
-        r = math.exp((fl - l) * st)
-        a = m[:, :2]
-        b = a * r
-        m[:, 2] = m[:, 2] + (a - b) @ centre
-        m[:, :2] = b
-        out[int(k)] = (used, m)
-        notes.append(f"slice {int(k)}: scale step {math.exp(l):.5f} rejected as an outlier, "
-                     f"replaced by the fit {math.exp(fl):.5f}")
-    return out
-
-
-def estimate_alignment(
-    images,
-    *,
-    model: str = "similarity",
-    reference: int | None = None,
-    max_size: int = 1024,
-    ecc_iterations: int = 50,
-    ecc_eps: float = 1e-6,
-    smooth: float = 1.0,
-    equalise: bool = True,
-    max_blur: float = 8.0,
-    scale_degree: int | None = None,
-    brightness: bool | str = "auto",
-) -> Alignment:
-    """Register every slice of a focal stack onto the reference slice's grid.
-
-    Parameters
-    ----------
-    images : (P, H, W) array or sequence of P images
-        Exposure-independent grey images (tone-mapped slices or log radiance), float; colour
-        ``(H, W, 3)`` slices are converted to luminance.  One image per slice: the frames of an
-        exposure bracket share the slice's transform.
-    model : {"similarity", "scale", "translation", "euclidean", "affine"}
-        Motion model of each neighbour pair (see :data:`MODELS`).  "similarity" handles the
-        magnification change with focus plus drift (and a residual rotation).
-    reference : int, optional
-        Reference slice, default ``P // 2`` (``formats.md``).
-    max_size : int
-        Registration runs on images downsampled (``INTER_AREA``) to at most this many pixels
-        along the longer side; the maps are converted back to full resolution.
-    ecc_iterations, ecc_eps, smooth, equalise, max_blur :
-        ECC settings of the full-resolution level (:func:`register_pair`).
-    scale_degree : int, optional
-        Fit the per-pair scale steps with a polynomial of this degree in the slice index and
-        replace outliers by the fit (None: off).
-    brightness : bool or "auto"
-        Fit :attr:`Alignment.gain` on ``images`` (:func:`normalise_brightness`).  "auto": only
-        when every value is >= 0 (a gain is meaningless on log radiance; fit it later on the
-        images to be fused).
-
-    Returns
-    -------
-    Alignment
-
-    Notes
-    -----
-    Pairs ECC cannot register fall back to the phase-correlation shift, listed in
-    ``Alignment.notes`` and reported by an :class:`AlignmentWarning`.
-    """
-    if model not in MODELS:
-        raise ValueError(f"model must be one of {MODELS}, not {model!r}")
-    p = len(images)
-    if p < 1:
-        raise ValueError("no images")
-    ref = p // 2 if reference is None else int(reference)
-    if not 0 <= ref < p:
-        raise ValueError(f"reference {ref} outside 0..{p - 1}")
-    grey0 = _grey(images[0])
-    h, w = grey0.shape
-    f = min(1.0, float(max_size) / max(h, w))
-    small = []
-    nonneg = True
-    for k in range(p):
-        g = grey0 if k == 0 else _grey(images[k])
-        if g.shape != (h, w):
-            raise ValueError(f"slice {k} has shape {g.shape}, expected {(h, w)}")
-        if not np.all(np.isfinite(g)):
-            raise ValueError(f"slice {k} has non-finite values")
-        nonneg = nonneg and float(g.min()) >= 0.0
-        small.append(_resize(g, f))
-    sh, sw = small[0].shape
-    centre_small = np.array([(sw - 1) / 2.0, (sh - 1) / 2.0])
-
-    pair_mats: dict[int, tuple[int, np.ndarray]] = {}
-    pairs = []
-    notes: list[str] = []
-    ecc_ok = {ref: True}
-    opts = dict(model=model, ecc_iterations=ecc_iterations, ecc_eps=ecc_eps, smooth=smooth, equalise=equalise,
-                max_blur=max_blur)
-    order = [(k - 1, k) for k in range(ref + 1, p)] + [(k + 1, k) for k in range(ref - 1, -1, -1)]
-    for a, b in order:
-        m, info = register_pair(small[a], small[b], **opts)
-        used = a
-        if info["method"] != "ecc":
-            # the neighbour may be the bad slice (blank, out of the field): skip over it
-            a2 = 2 * a - b
-            if a != ref and ecc_ok.get(a2, False):
-                m2, info2 = register_pair(small[a2], small[b], **opts)
-                if info2["method"] == "ecc":
-                    info2["note"] = f"registered to slice {a2}: ECC failed with slice {a}"
-                    m, info, used = m2, info2, a2
-            if info["method"] != "ecc" and info["phase_response"] < _MIN_PHASE_RESPONSE:
-                m = np.eye(2, 3)
-                info["note"] += (f"; phase correlation inconclusive (response {info['phase_response']:.3f}), "
-                                 "slice taken as registered to its neighbour")
-        ecc_ok[b] = info["method"] == "ecc"
-        pair_mats[b] = (used, m)
-        pairs.append({"slice": b, "neighbour": used, **info})
-        if info["note"]:
-            msg = f"slice {b} -> {used}: {info['note']}"
-            notes.append(msg)
-            warnings.warn(msg, AlignmentWarning, stacklevel=2)
-    if scale_degree is not None and model not in ("translation", "euclidean"):
-        pair_mats = _fit_scale_steps(pair_mats, ref, int(scale_degree), centre_small, notes)
-
-    composed = np.zeros((p, 2, 3))
-    composed[ref] = np.eye(2, 3)
-    for _, b in order:
-        used, m = pair_mats[b]
-        composed[b] = _compose(m, composed[used])
-    fx, fy = sw / w, sh / h
-    if (sh, sw) != (h, w):
-        for k in range(p):
-            if k != ref:
-                composed[k] = _rescale(composed[k], 1.0 / fx, 1.0 / fy)
-    composed[ref] = np.eye(2, 3)
-
-    centre = np.array([(w - 1) / 2.0, (h - 1) / 2.0, 1.0])
-    scale = np.array([_scale_of(m) for m in composed])
-    shift = np.array([m @ centre - centre[:2] for m in composed])
-    cov = coverage_mask(composed, (h, w))
-    al = Alignment(composed, ref, cov, scale, shift, np.ones(p), model, pairs, notes, float(sw) / w)
-    if brightness is True or (brightness == "auto" and nonneg):
-        al.gain = normalise_brightness(images, al, aligned=False)
-    return al

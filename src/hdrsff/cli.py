@@ -43,7 +43,7 @@ def reconstruct(
     z_step: Optional[float] = typer.Option(None, "--z-step", help="Slice spacing in micrometres (folder/TIFF input)."),
     glob: Optional[str] = typer.Option(None, "--glob", help="Folder input: only images matching this pattern."),
     bracket: int = typer.Option(1, "--bracket", help="Folder input: N consecutive images per z (EXIF exposures)."),
-    align: bool = typer.Option(False, "--align/--no-align", help="Register the slices onto the middle one (for stacks that drift or breathe)."),
+    align: bool = typer.Option(True, "--align/--no-align", help="Register the slices onto the middle one (stage drift, focus breathing); --no-align for a stack known to be registered."),
     segment: bool = typer.Option(True, "--segment/--no-segment", help="Segment the specimen (mask.png)."),
     grabcut: bool = typer.Option(False, "--grabcut", help="Refine the specimen mask with GrabCut."),
     align_model: str = typer.Option("similarity", "--align-model", help="translation | scale | similarity | affine."),

@@ -46,6 +46,8 @@ class HdrStage:
     response: Response | None  # None for linear (16-bit) input
     exposures_s: list  # per slice, the bracket's exposure times (s)
     thumbnail: list  # the reference slice's bracket (native dtype), for the report
+    focus: np.ndarray | None = None  # float32 (P, H, W): what SFF measures, when the tone mapper gives its own
+    alignment: object | None = None  # hdrsff.align.Alignment: the arrays above are then on each slice's own grid
 
 
 def _calibration_slices(n: int, k: int = CALIBRATION_SLICES) -> list[int]:
@@ -55,12 +57,18 @@ def _calibration_slices(n: int, k: int = CALIBRATION_SLICES) -> list[int]:
 
 
 def hdr_stage(stack, *, response=None, tonemap: str = DEFAULT_TONEMAP, response_method: str = "debevec",
-              progress=None, timer=None) -> HdrStage:
+              progress=None, timer=None, register=None) -> HdrStage:
     """Calibrate (unless ``response`` is given), merge every bracket and tone-map the stack.
 
     8-bit brackets need a response curve (calibrated from up to :data:`CALIBRATION_SLICES`
     slices spread over z, so samples span the value range and several slices); 16-bit input is
     taken as linear and merges without one.
+
+    ``register(radiance) -> Alignment``, when given, registers the merged radiance (linear
+    light: :mod:`hdrsff.align`) before the tone mapping, which then takes the misregistration
+    into account (FS-LTMO smooths its base along z on the reference grid,
+    :func:`hdrsff.tonemap.local.fs_ltmo_decompose`); every array of the result stays on its
+    slice's own grid, and ``alignment`` says how to bring it onto the reference grid.
     """
     from .tonemap import luminance, tonemap_stack  # noqa: F401  (import cost only for HDR input)
 
@@ -114,10 +122,31 @@ def hdr_stage(stack, *, response=None, tonemap: str = DEFAULT_TONEMAP, response_
             raise HdrsffError(f"{stack.source}: --tonemap {tonemap} needs the same number of exposures at every z")
         kw = {"brackets": np.stack(brackets), "exposures_s": np.asarray(exposures, np.float64)}
     del brackets
+    alignment = None
+    if register is not None and P > 1:
+        with timer("align"):
+            alignment = register(radiance)
+    focus = None
     with timer("tonemap"):
-        display = tonemap_stack(radiance, tonemap, **kw)
+        if get_tonemapper(tonemap).name == "local":
+            # one FS-LTMO decomposition gives both the display and the log-encoded focus images
+            from .tonemap.local import local_outputs
+
+            warp = {}
+            if alignment is not None:
+                from .align import unwarp_slice, warp_slice
+
+                mats, shp = alignment.matrices, (H, W)
+                warp = {"to_ref": lambda k, x: warp_slice(x, mats[k], shp, interpolation=_LINEAR, clip=False),
+                        "to_native": lambda k, x: unwarp_slice(x, mats[k], shp)}
+            display, focus = local_outputs(radiance, **warp)
+        else:
+            display = tonemap_stack(radiance, tonemap, **kw)
     kw.clear()
-    return HdrStage(radiance, display, saturated, response, exposures, thumb)
+    return HdrStage(radiance, display, saturated, response, exposures, thumb, focus, alignment)
+
+
+_LINEAR = 1  # cv2.INTER_LINEAR (cv2 is imported lazily by the stages that need it)
 
 
 @dataclass
@@ -200,6 +229,8 @@ def hdr_focus_images(hdr: HdrStage, tonemap: str = DEFAULT_TONEMAP) -> tuple[np.
     from .tonemap import get as get_tonemapper
 
     if get_tonemapper(tonemap).name == "local":
+        if hdr.focus is not None:
+            return hdr.focus, colour
         from .tonemap.local import sff_stack
 
         return sff_stack(hdr.radiance), colour
@@ -207,13 +238,16 @@ def hdr_focus_images(hdr: HdrStage, tonemap: str = DEFAULT_TONEMAP) -> tuple[np.
 
 
 def load_focus_stack(stack, *, tonemap: str = DEFAULT_TONEMAP, response=None, response_method: str = "debevec",
-                     progress=None, timer=None) -> FocusStack:
-    """Read a stack into the grey images SFF measures (HDR input: calibrate, merge, tone-map first)."""
+                     progress=None, timer=None, register=None) -> FocusStack:
+    """Read a stack into the grey images SFF measures (HDR input: calibrate, merge, tone-map first).
+
+    ``register``: see :func:`hdr_stage` (HDR input only; the images stay on each slice's grid).
+    """
     progress = progress or _noop_progress
     timer = timer or _Timer()
     if stack.is_hdr:
         hdr = hdr_stage(stack, response=response, tonemap=tonemap, response_method=response_method,
-                        progress=progress, timer=timer)
+                        progress=progress, timer=timer, register=register)
         grey, colour = hdr_focus_images(hdr, tonemap)
         return FocusStack(grey, colour, hdr)
     P, H, W = stack.n_slices, stack.height, stack.width
@@ -263,7 +297,7 @@ def reconstruct(
     pattern: str | None = None,
     bracket: int = 1,
     tonemap: str = DEFAULT_TONEMAP,
-    align: bool = False,
+    align: bool = True,
     align_model: str = "similarity",
     segment: bool = True,
     grabcut: bool = False,
@@ -300,11 +334,14 @@ def reconstruct(
         Folder input: every ``bracket`` consecutive images (by name) form one slice's exposure
         bracket, with exposure times from EXIF.
     align : bool
-        Off by default for now: on the simulator's deep, drift-free stacks the registration reads
-        defocus changes as a 0.3 %/slice magnification and doubles the depth error (issue 5 is
-        open for it).  On: register every slice onto the reference (middle) slice before measuring focus
-        (:mod:`hdrsff.align`: phase correlation + ECC, chained to neighbours); the slices of a
-        bracket share one transform.  Pixels some slice never covers are marked unreliable.
+        Register every slice onto the reference (middle) slice (:mod:`hdrsff.align`: phase
+        correlation, then a blur-equalised, flat-region-weighted Gauss-Newton fit of a similarity
+        per neighbour pair, the magnification fitted over the stack), on the merged radiance for
+        HDR input; the slices of a bracket share one transform.  Focus is measured on every
+        slice's own grid and the focus volume is registered (:func:`hdrsff.align.warp_volume`);
+        FS-LTMO smooths its base along z on the reference grid.  Pixels some slice never covers
+        are marked unreliable and refilled.  On a stack that does not drift it changes the depth
+        RMSE by <= 1 % (simulator, ``tests/test_align_sim.py``).
     align_model : {"similarity", "translation", "scale", "euclidean", "affine"}
         Motion model of the alignment.
     segment : bool
@@ -354,25 +391,46 @@ def reconstruct(
     P, H, W = stack.n_slices, stack.height, stack.width
     if isinstance(response, (str, Path)):
         response = Response.from_csv(response)
-    fs = load_focus_stack(stack, tonemap=tonemap, response=response, response_method=response_method,
-                          progress=progress, timer=timer)
-    grey, colour, hdr = fs.grey, fs.colour, fs.hdr
-    alignment = None
+    register = None
     if align and P > 1:
-        from .align import MODELS, apply_alignment, estimate_alignment
+        from .align import MODELS, estimate_alignment
 
         if align_model not in MODELS:
             raise HdrsffError(f"unknown alignment model {align_model!r}; choose one of {', '.join(MODELS)}")
+
+        def register(radiance):
+            # on linear light: defocus blurs light, and a blurred highlight is not the display
+            # encoding of the sharp one blurred (hdrsff.align)
+            return estimate_alignment(radiance, model=align_model, reference=stack.reference_index,
+                                      linear=radiance, brightness=False)
+
+    fs = load_focus_stack(stack, tonemap=tonemap, response=response, response_method=response_method,
+                          progress=progress, timer=timer, register=register)
+    grey, colour, hdr = fs.grey, fs.colour, fs.hdr
+    alignment = hdr.alignment if hdr is not None else None
+    if align and P > 1 and hdr is None:
         with timer("align"):
             alignment = estimate_alignment(grey, model=align_model, reference=stack.reference_index)
+    with timer("focus"):
+        # focus is measured on every slice's own grid, then the volume is registered
+        # (hdrsff.align.warp_volume: resampling the images would blur them by their sub-pixel phase)
+        volume = focus_volume_of(grey, op.name, window, aggregation)
+    if alignment is not None:
+        from .align import apply_alignment, normalise_brightness, warp_volume
+
+        with timer("align"):
+            volume = warp_volume(volume, alignment)
             grey = apply_alignment(grey, alignment)
             if colour is not None:
                 colour = apply_alignment(colour, alignment)
             if hdr is not None:
                 hdr.radiance = apply_alignment(hdr.radiance, alignment)
-                hdr.display = colour if colour is not None else grey
-    with timer("focus"):
-        volume = focus_volume_of(grey, op.name, window, aggregation)
+                hdr.display = colour if colour is not None else apply_alignment(hdr.display, alignment)
+                hdr.saturated = apply_alignment(hdr.saturated.view(np.uint8), alignment,
+                                                interpolation=0).astype(bool)  # nearest
+                hdr.focus = None
+                # brightness gains of the display images, for the all-in-focus image
+                alignment.gain = normalise_brightness(hdr.display, alignment, aligned=True, max_size=256)
 
     z = stack.z.astype(np.float64)
     ref = grey[stack.reference_index]

@@ -28,11 +28,12 @@ import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from .camera import Camera
 from .optics import BlurLadder, coaxial_radiance, defocus_sigma, drift_affines, surface_cos, warp_affine
-from .specimens import Specimen, make_specimen
+from .specimens import Specimen, default_pixel_um, make_specimen
 
 __all__ = ["Acquisition", "simulate", "write_acquisition", "DEFAULT_EXPOSURES_S", "REFERENCE_EXPOSURE_S",
            "HIGHLIGHT_EXPOSURE_S", "LAMPS",
@@ -143,6 +144,21 @@ def _luma(img: np.ndarray) -> np.ndarray:
     return img @ _LUMA if img.ndim == 3 else img
 
 
+def _area_specimen(fine: Specimen, ss: int, pixel_um: float) -> Specimen:
+    """The camera-pixel view of a specimen built ``ss`` times finer: every map averaged over the
+    ``ss x ss`` fine pixels of a camera pixel (the mask by majority, the material by the block's
+    first fine pixel)."""
+    H, W = fine.shape[0] // ss, fine.shape[1] // ss
+
+    def area(x):
+        return cv2.resize(np.ascontiguousarray(x, np.float32), (W, H), interpolation=cv2.INTER_AREA)
+
+    mat = None if fine.material is None else np.ascontiguousarray(fine.material[::ss, ::ss])
+    return Specimen(fine.name, area(fine.height_um), area(fine.albedo), area(fine.specular), area(fine.roughness),
+                    area(fine.mask.astype(np.float32)) >= 0.5, pixel_um=float(pixel_um), material=mat,
+                    materials=fine.materials, params=dict(fine.params, supersample=ss))
+
+
 def simulate(name: str = "screw", *, height: int = 384, width: int = 512, n_slices: int = 14,
              exposures=DEFAULT_EXPOSURES_S, mode: str = "bracket", noise: float = 1.0, seed: int = 0,
              colour: bool = False, z_range_um=None, relief_um: float | None = None,
@@ -151,7 +167,7 @@ def simulate(name: str = "screw", *, height: int = 384, width: int = 512, n_slic
              metering: str = "centre", lamp: str = "highlights", blur: str = "gather",
              camera: Camera | None = None, slice_affine=None,
              drift_px: float = 0.0, magnification: float = 0.0,
-             specimen: Specimen | None = None) -> Acquisition:
+             specimen: Specimen | None = None, supersample: int = 1) -> Acquisition:
     """Simulate a microscope acquisition of specimen ``name``.
 
     Parameters
@@ -199,6 +215,15 @@ def simulate(name: str = "screw", *, height: int = 384, width: int = 512, n_slic
         image centre; 0 = none.  Both build ``slice_affine`` (which must then be None).
     specimen : use this specimen instead of building one (``name``, ``height``, ``width``,
         ``relief_um``, ``pixel_um`` are then taken from it).
+    supersample : render the optics on a grid ``supersample`` times finer (the same specimen,
+        ``pixel_um / supersample``) and integrate each camera pixel over its area
+        (``INTER_AREA``).  With ``slice_affine`` (drift, magnification) the warp is then applied
+        on the fine grid, as a camera sampling a shifted image does; at ``supersample=1`` the
+        rendered irradiance itself is resampled at the camera's pixel scale, which low-passes
+        each slice by an amount that depends on its sub-pixel shift (Lanczos-4 halves the
+        Laplacian energy of white noise at half a pixel) -- a defocus cue that a real stage
+        drift does not give.  The truth (``specimen``) is the fine specimen's maps averaged over
+        the camera pixels.  Compare stacks with and without drift at the same ``supersample``.
 
     Returns
     -------
@@ -222,16 +247,28 @@ def simulate(name: str = "screw", *, height: int = 384, width: int = 512, n_slic
     if camera is None:
         camera = Camera(noise=float(noise))
 
-    spec = specimen if specimen is not None else make_specimen(
-        name, height=height, width=width, seed=seed, relief_um=relief_um, pixel_um=pixel_um)
+    ss = int(supersample)
+    if ss < 1 or ss != supersample:
+        raise ValueError(f"supersample must be a positive integer, got {supersample}")
+    if ss > 1 and specimen is not None:
+        raise ValueError("supersample > 1 builds its own specimen on the fine grid; do not pass specimen")
+    if ss == 1:
+        spec = specimen if specimen is not None else make_specimen(
+            name, height=height, width=width, seed=seed, relief_um=relief_um, pixel_um=pixel_um)
+        fine = spec
+    else:
+        p_um = float(default_pixel_um(int(width)) if pixel_um is None else pixel_um)
+        fine = make_specimen(name, height=int(height) * ss, width=int(width) * ss, seed=seed, relief_um=relief_um,
+                             pixel_um=p_um / ss)
+        spec = _area_specimen(fine, ss, p_um)
     name = spec.name
     H, W = spec.shape
     h = spec.height_um
 
-    # --- light leaving the in-focus surface
-    cos_t = surface_cos(h, spec.pixel_um)
-    tints = spec.tints() if colour else (None, None)
-    scene = coaxial_radiance(spec.albedo, spec.specular, spec.roughness, cos_t, irradiance=1.0,
+    # --- light leaving the in-focus surface (on the render grid)
+    cos_t = surface_cos(fine.height_um, fine.pixel_um)
+    tints = fine.tints() if colour else (None, None)
+    scene = coaxial_radiance(fine.albedo, fine.specular, fine.roughness, cos_t, irradiance=1.0,
                              illum_na=illum_na, specular_gain=specular_gain,
                              diffuse_tint=tints[0], specular_tint=tints[1])
     if irradiance is not None and not float(irradiance) > 0:
@@ -251,25 +288,34 @@ def simulate(name: str = "screw", *, height: int = 384, width: int = 512, n_slic
         kappa = float(kappa_px_per_um)
     if not kappa >= 0:
         raise ValueError(f"kappa must be >= 0, got {kappa}")
-    max_sigma = kappa * max(float(np.max(np.abs(z[0] - h))), float(np.max(np.abs(z[-1] - h))))
+    hf, kf = fine.height_um, kappa * ss  # the render grid: its heights, blur in its pixels
+    max_sigma = kf * max(float(np.max(np.abs(z[0] - hf))), float(np.max(np.abs(z[-1] - hf))))
     ladder = BlurLadder.build(scene, max_sigma)
     if drift_px or magnification:
         if slice_affine is not None:
             raise ValueError("give either slice_affine or drift_px/magnification, not both")
-        slice_affine = drift_affines(n_slices, scene.shape[:2], drift_px=drift_px, magnification=magnification,
+        slice_affine = drift_affines(n_slices, (H, W), drift_px=drift_px, magnification=magnification,
                                      seed=seed)
     if slice_affine is not None:
         slice_affine = np.asarray(slice_affine, dtype=np.float64)
         if slice_affine.shape != (n_slices, 2, 3):
             raise ValueError(f"slice_affine must have shape ({n_slices}, 2, 3), got {slice_affine.shape}")
-    radiance = np.empty((n_slices,) + scene.shape, np.float32)
+    radiance = np.empty((n_slices, H, W) + scene.shape[2:], np.float32)
+    if slice_affine is not None and ss > 1:
+        # camera pixel centre x -> fine-grid coordinate ss x + (ss - 1) / 2
+        A = np.array([[ss, 0.0, (ss - 1) / 2.0], [0.0, ss, (ss - 1) / 2.0], [0.0, 0.0, 1.0]])
+        warps = [(A @ np.vstack([m, [0.0, 0.0, 1.0]]) @ np.linalg.inv(A))[:2] for m in slice_affine]
+    else:
+        warps = slice_affine
     for p in range(n_slices):
-        sig = defocus_sigma(h, z[p], kappa)
+        sig = defocus_sigma(hf, z[p], kf)
         r = ladder.render(sig) if blur == "gather" else ladder.render_scatter(sig)
-        if slice_affine is not None:
-            r = warp_affine(r, slice_affine[p])
+        if warps is not None:
+            r = warp_affine(r, warps[p])
+        if ss > 1:
+            r = cv2.resize(r, (W, H), interpolation=cv2.INTER_AREA)
         radiance[p] = r
-    del ladder
+    del ladder, scene
 
     # --- lamp: everything so far is linear in the lamp irradiance E (radiance computed at E = 1)
     lamp_default = irradiance is None
@@ -320,6 +366,7 @@ def simulate(name: str = "screw", *, height: int = 384, width: int = 512, n_slic
                     response="sRGB(max(u - black, 0) / (1 - black)), u = X (1 + X/x_white^2) / (1 + X), "
                              "X = radiance * exposure_s"),
         slice_affine=None if slice_affine is None else slice_affine.tolist(),
+        supersample=ss,
         specimen_params=spec.params,
     )
     return Acquisition(z_um=z, exposures_s=exposures_s, frames=frames, radiance=radiance, specimen=spec,

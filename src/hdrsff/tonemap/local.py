@@ -201,18 +201,43 @@ def _check_params(sigma_z, truncate, eps_g, detail_gain, eps_rel):
 # --------------------------------------------------------------------------------------------
 def fs_ltmo_decompose(lum, *, mask=None, eps_rel: float = 1e-6, radius: int | None = None,
                       eps_g: float = 0.16, sigma_z: float = 1.5, truncate: float = 3.0,
-                      q_lo: float = 0.005, q_hi: float = 0.995, target_range: float = 2.0) -> LocalDecomposition:
-    """Steps 1-5 of FS-LTMO on a (P, H, W) luminance stack; see :func:`local_tonemap` for the parameters."""
+                      q_lo: float = 0.005, q_hi: float = 0.995, target_range: float = 2.0,
+                      to_ref=None, to_native=None) -> LocalDecomposition:
+    """Steps 1-5 of FS-LTMO on a (P, H, W) luminance stack; see :func:`local_tonemap` for the parameters.
+
+    ``to_ref(k, img)`` and ``to_native(k, img)`` (both or neither) resample an (H, W) float32
+    image of slice ``k`` between its own pixel grid and the reference slice's, for a stack whose
+    slices are not registered (drift, focus breathing; :mod:`hdrsff.align`).  Step 3 then
+    smooths the bases along z *on the reference grid*, where the same pixel is the same point
+    of the specimen, and only the smoothing's correction ``b~_k - b_k`` is taken back to slice
+    ``k``'s grid: ``b~_k(native) = b_k + to_native(k, b~_k(ref) - to_ref(k, b_k))``.  Every
+    layer of the result stays on the slices' own grids (``log_lum`` is never resampled), so a
+    focus measure of the output sees the texture as the camera recorded it -- a sub-pixel
+    resampling of the images themselves would low-pass each slice by an amount that depends on
+    its sub-pixel phase (Lanczos-4 halves the Laplacian energy of white noise at half a pixel),
+    which SFF reads as defocus.  The quantiles of step 5 are taken on the reference grid.
+    """
     lum = np.asarray(lum, dtype=np.float32)
     if lum.ndim != 3:
         raise ValueError(f"FS-LTMO needs a (P, H, W) luminance stack, got shape {lum.shape}")
+    if (to_ref is None) != (to_native is None):
+        raise ValueError("give both to_ref and to_native, or neither")
     _check_params(sigma_z, truncate, eps_g, 1.0, eps_rel)
     r = guided_radius(lum.shape) if radius is None else int(radius)
     eps = relative_epsilon(lum, eps_rel)
     l = log_luminance(lum, eps)
     b = base_layer(l, r, eps_g)
-    bz = smooth_along_z(b, sigma_z, truncate)
-    p_lo, p_hi, c = local_statistics(bz, mask=mask, q_lo=q_lo, q_hi=q_hi, target_range=target_range)
+    if to_ref is None:
+        bz = smooth_along_z(b, sigma_z, truncate)
+        stat_base = bz
+    else:
+        b_ref = np.stack([np.asarray(to_ref(k, b[k]), np.float32) for k in range(len(b))])
+        stat_base = smooth_along_z(b_ref, sigma_z, truncate)
+        bz = np.empty_like(b)
+        for k in range(len(b)):
+            bz[k] = b[k] + np.asarray(to_native(k, stat_base[k] - b_ref[k]), np.float32)
+        del b_ref
+    p_lo, p_hi, c = local_statistics(stat_base, mask=mask, q_lo=q_lo, q_hi=q_hi, target_range=target_range)
     return LocalDecomposition(l, b, bz, LocalStats(eps, p_lo, p_hi, c, r))
 
 
@@ -350,6 +375,44 @@ def sff_stack(radiance, *, mask=None, decades: float = SFF_DECADES, **params) ->
     lum = luminance(np.maximum(rad, 0), colour=rad.ndim == 4)
     y = local_tonemap(lum, mask=mask, **params)
     return log_encode(y, decades)
+
+
+def local_outputs(radiance, *, decades: float = SFF_DECADES, to_ref=None, to_native=None, display_gamma: float = 2.2,
+                  saturation: float = 1.0, **params) -> tuple[np.ndarray, np.ndarray]:
+    """One FS-LTMO run, both products: ``(display, focus)``.
+
+    ``display`` is :func:`hdrsff.tonemap.tonemap_stack` ``(radiance, "local")`` (gamma-encoded,
+    colour restored) and ``focus`` is :func:`sff_stack` ``(radiance)``, from a single
+    decomposition (the pipeline needs both, and the guided filters are the operator's cost).
+    ``to_ref`` / ``to_native``: a stack whose slices are not registered, see
+    :func:`fs_ltmo_decompose`; both outputs then stay on the slices' own grids.
+
+    Returns
+    -------
+    display : float32, (P, H, W) or (P, H, W, 3), in [0, 1];  focus : float32, (P, H, W), in [0, 1].
+    """
+    from .basic import encode, luminance, restore_colour
+
+    rad = np.asarray(radiance, dtype=np.float32)
+    if not (rad.ndim == 3 or (rad.ndim == 4 and rad.shape[-1] == 3)):
+        raise ValueError(f"radiance must be a (P, H, W) or (P, H, W, 3) stack, got shape {rad.shape}")
+    if not np.isfinite(rad).all():
+        raise ValueError("radiance contains NaN or infinite values")
+    rad = np.maximum(rad, 0)
+    colour = rad.ndim == 4
+    lum = luminance(rad, colour=colour)
+    detail_gain = params.pop("detail_gain", 1.0)
+    _check_params(params.get("sigma_z", 1.5), params.get("truncate", 3.0), params.get("eps_g", 0.16),
+                  detail_gain, params.get("eps_rel", 1e-6))
+    if not (lum > 0).any():
+        y = np.zeros(lum.shape, np.float32)
+    else:
+        dec = fs_ltmo_decompose(lum, to_ref=to_ref, to_native=to_native, **params)
+        y = compose(dec.log_lum, dec.base_z, dec.stats.p_hi, dec.stats.compression, detail_gain)
+        del dec
+    focus = log_encode(y, decades)
+    out = restore_colour(rad, lum, y, saturation) if colour else y
+    return encode(out, "gamma", display_gamma), focus
 
 
 # --------------------------------------------------------------------------------------------
