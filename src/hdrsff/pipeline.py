@@ -137,8 +137,8 @@ def hdr_stage(stack, *, response=None, tonemap: str = DEFAULT_TONEMAP, response_
                 from .align import unwarp_slice, warp_slice
 
                 mats, shp = alignment.matrices, (H, W)
-                warp = {"to_ref": lambda k, x: warp_slice(x, mats[k], shp, interpolation=_LINEAR, clip=False),
-                        "to_native": lambda k, x: unwarp_slice(x, mats[k], shp)}
+                warp = {"to_ref": lambda k, x: warp_slice(x, mats[k], shp, interpolation=_LANCZOS, clip=False),
+                        "to_native": lambda k, x: unwarp_slice(x, mats[k], shp, interpolation=_LANCZOS)}
             display, focus = local_outputs(radiance, **warp)
         else:
             display = tonemap_stack(radiance, tonemap, **kw)
@@ -146,7 +146,10 @@ def hdr_stage(stack, *, response=None, tonemap: str = DEFAULT_TONEMAP, response_
     return HdrStage(radiance, display, saturated, response, exposures, thumb, focus, alignment)
 
 
-_LINEAR = 1  # cv2.INTER_LINEAR (cv2 is imported lazily by the stages that need it)
+_LANCZOS = 4  # cv2.INTER_LANCZOS4 (cv2 is imported lazily by the stages that need it).  The FS-LTMO base
+# keeps its edges (guided filter), and resampling it bilinearly twice leaves a phase-dependent
+# ridge in the detail layer at every edge, which SFF measures: screw, seed 2, drift 10 px +
+# 0.25 %/slice, depth RMSE x1.165 of the still stack with bilinear, x1.072 cubic, x1.030 Lanczos-4.
 
 
 @dataclass
