@@ -205,3 +205,34 @@ def test_input_checks(grey_scene):
         merge_bracket(frames, -t, resp)
     with pytest.raises(ValueError, match="above 255"):
         merge_bracket(frames.astype(np.uint16) * 256, t, bit_depth=8)
+
+
+def _reference_merge(frames, t, response, lo=3, hi=250, full_well=10000.0, read_noise=5.0):
+    """The module docstring's estimator written out directly (np.interp for the quantisation
+    variance at the predicted exposure), grey 8-bit: the reference for the table-driven merge."""
+    f = np.asarray(frames)
+    t = np.asarray(t, np.float64)
+    lut = np.exp(response.log_exposure[:, 0])
+    qvar = np.gradient(lut) ** 2 / 12.0
+    x = lut[f]
+    m = (f >= lo) & (f <= hi)
+    k = full_well / lut[hi + 1]
+    tt = t[:, None, None]
+    den0 = (m * tt).sum(0)
+    e0 = np.where(den0 > 0, (m * x).sum(0) / np.where(den0 > 0, den0, 1), 0)
+    xp = e0[None] * tt
+    var = xp / k + (read_noise / k) ** 2 + np.interp(xp, lut, qvar)
+    w = m * tt ** 2 / var
+    return np.where(w.sum(0) > 0, (w * x / tt).sum(0) / np.where(w.sum(0) > 0, w.sum(0), 1), np.nan)
+
+
+def test_agrees_with_the_direct_estimator(grey_scene, grey_calibrated):
+    """The merge looks values and the quantisation variance up in tables (cv2.LUT, a log-spaced
+    qvar table indexed once per pixel); it must be the estimator of the module docstring."""
+    sl, t = grey_scene
+    frames = GREY.bracket(sl[0], t, np.random.default_rng(5))
+    got = merge_bracket(frames, t, grey_calibrated).radiance.astype(np.float64)
+    want = _reference_merge(frames, t, grey_calibrated)
+    ok = np.isfinite(want)
+    assert ok.mean() > 0.9
+    np.testing.assert_allclose(got[ok], want[ok], rtol=5e-5)

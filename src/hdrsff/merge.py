@@ -140,60 +140,50 @@ def merge_bracket(frames, exposures_s, response: Response | None = None, *, bit_
     if weights == "hat" and vmax != 255:
         raise ValueError("hat weights are defined for 8-bit values")
 
-    t32 = t.astype(np.float32).reshape(q, 1, 1, 1)
-    valid = (f >= lo) & (f <= hi)
-    clip_hi = f > hi
-    clip_lo = f < lo
-
     # relative exposure X per value, and the quantisation variance of each value
     if response is None:
         zs = np.arange(vmax + 1, dtype=np.float32)
         lut = np.maximum(zs - np.float32(black_level), 0)[:, None]
-        qvar = np.full_like(lut, 1.0 / 12.0)
+        qvar = None  # 1/12 DN^2 everywhere
     else:
         lut = response.lut()  # (256, Cr)
         lut64 = np.exp(response.log_exposure)
         step = np.gradient(lut64, axis=0)
         qvar = (step * step / 12.0).astype(np.float32)
     cr = lut.shape[1]
-    if cr == 1:
-        x = lut[:, 0][f]
-    else:
-        x = lut[f, np.arange(cr)]
-
-    if weights == "hat":
-        e, wsum = _merge_hat(f, x, t32, valid, response)
-        var_e = None
-    else:
-        x_max = lut[min(hi + 1, vmax)].astype(np.float64)  # (Cr,): exposure at clipping
-        k = (float(full_well) / np.maximum(x_max, 1e-30)).astype(np.float32)  # electrons per unit X
-        vm = valid.astype(np.float32)
-        den0 = (vm * t32).sum(axis=0)
-        e0 = np.where(den0 > 0, (vm * x).sum(axis=0) / np.where(den0 > 0, den0, 1), 0)  # Poisson MLE
-        x_pred = e0[None] * t32  # (Q,H,W,C)
-        var = x_pred / k + (np.float32(read_noise) / k) ** 2
-        # quantisation variance at the predicted exposure (interpolated along the response)
-        if response is None:
-            var += np.float32(1.0 / 12.0)
+    zs = np.arange(vmax + 1)
+    valid_t = ((zs >= lo) & (zs <= hi)).astype(np.float32)
+    e = np.empty((h, w, c), np.float32)
+    var_e = None if weights == "hat" else np.empty((h, w, c), np.float32)
+    wsum_all = np.empty((h, w, c), np.float32)
+    for ch in range(c):
+        cc = min(ch, cr - 1)
+        planes = [np.ascontiguousarray(f[j, ..., ch]) for j in range(q)]
+        if weights == "hat":
+            e[..., ch], wsum_all[..., ch] = _merge_hat_channel(planes, t, lut[:, cc], valid_t, response, cc)
         else:
-            for ch in range(c):
-                cc = min(ch, cr - 1)
-                var[..., ch] += np.interp(x_pred[..., ch].ravel(), lut[:, cc], qvar[:, cc]).reshape(q, h, w)
-        wj = vm * (t32 * t32) / var
-        wsum = wj.sum(axis=0)
-        num = (wj * (x / t32)).sum(axis=0)
-        e = np.where(wsum > 0, num / np.where(wsum > 0, wsum, 1), 0).astype(np.float32)
-        var_e = np.where(wsum > 0, 1.0 / np.where(wsum > 0, wsum, 1), np.inf)
+            x_max = float(lut[min(hi + 1, vmax), cc])  # exposure at clipping
+            k = float(full_well) / max(x_max, 1e-30)  # electrons per unit X
+            qv = None if qvar is None else _QVarTable(lut[:, cc], qvar[:, cc])
+            e[..., ch], var_e[..., ch] = _merge_noise_channel(planes, t, lut[:, cc], valid_t, k, float(read_noise), qv)
 
     # pixels with no usable exposure: shortest exposure if anything clipped high (lower bound), else longest
-    none = ~valid.any(axis=0)
+    fmax, fmin = f.max(axis=0), f.min(axis=0)  # (H, W, C), over the bracket
+    any_hi = fmax > hi
+    none = ~(((f >= lo) & (f <= hi)).any(axis=0)) if weights == "hat" else ~np.isfinite(var_e)
     if none.any():
         i_short, i_long = int(np.argmin(t)), int(np.argmax(t))
-        any_hi = clip_hi.any(axis=0)
-        fb = np.where(any_hi, x[i_short] / np.float32(t[i_short]), x[i_long] / np.float32(t[i_long]))
+        fb = np.empty((h, w, c), np.float32)
+        for ch in range(c):
+            cc = min(ch, cr - 1)
+            x_s = _table(lut[:, cc], np.ascontiguousarray(f[i_short, ..., ch])) / np.float32(t[i_short])
+            x_l = _table(lut[:, cc], np.ascontiguousarray(f[i_long, ..., ch])) / np.float32(t[i_long])
+            fb[..., ch] = np.where(any_hi[..., ch], x_s, x_l)
         e = np.where(none, fb, e).astype(np.float32)
-    sat_c = clip_hi.all(axis=0)
-    under_c = clip_lo.all(axis=0)
+    clip_hi, clip_lo = (fmin > hi)[None], (fmax < lo)[None]
+    wsum = wsum_all
+    sat_c = clip_hi[0]
+    under_c = clip_lo[0]
     saturated = sat_c.any(axis=-1)
     underexposed = under_c.all(axis=-1)
 
@@ -206,6 +196,104 @@ def merge_bracket(frames, exposures_s, response: Response | None = None, *, bit_
         conf = conf.astype(np.float32)
     rad = e if c > 1 else e[..., 0]
     return MergeResult(np.ascontiguousarray(rad, dtype=np.float32), saturated, underexposed, conf)
+
+
+def _table(values: np.ndarray, plane: np.ndarray) -> np.ndarray:
+    """``values[plane]`` for an integer plane: ``cv2.LUT`` for 8 bits (SIMD), ``np.take`` else."""
+    if plane.dtype == np.uint8 and values.shape[0] == 256:
+        import cv2
+
+        return cv2.LUT(plane, np.ascontiguousarray(values, np.float32))
+    return np.take(np.asarray(values, np.float32), plane)
+
+
+class _QVarTable:
+    """The quantisation variance ``(dX/dz)^2 / 12`` as a function of the exposure ``X``, for the
+    weights at the predicted exposure ``X_j = E0 t_j``: linear interpolation along the response
+    (``np.interp`` over the 256 ``(X(z), qvar(z))`` points) tabulated on 4096 points uniform in
+    ``ln X``, looked up by nearest point.  The index of ``E0`` is computed once per pixel and
+    each frame adds the integer offset of ``ln t_j`` (nearest), so a frame costs an integer add
+    and a gather instead of ``np.interp``'s binary search (the merge's largest cost): the
+    relative error of the ``X`` at which ``qvar`` is read is <= one table step, 0.2 % on an
+    8-bit response."""
+
+    N = 4096
+
+    def __init__(self, x_of_z, qvar_of_z):
+        x = np.asarray(x_of_z, np.float64)
+        q = np.asarray(qvar_of_z, np.float64)
+        pos = x[x > 0]
+        a = float(np.log(pos.min())) if pos.size else -30.0
+        b = float(np.log(max(x.max(), 1e-30)))
+        b = b if b > a + 1e-6 else a + 1.0
+        # margins of half the range below and above: E0 t_j reaches beyond the response's range
+        span = b - a
+        self.a, self.s = a - 0.5 * span, (self.N - 1) / (2.0 * span)
+        grid = np.exp(self.a + np.arange(self.N) / self.s)
+        self.table = np.interp(grid, x, q).astype(np.float32)
+        self.low = np.float32(np.interp(0.0, x, q))  # X <= 0: np.interp's left value
+
+    def base(self, e0: np.ndarray) -> np.ndarray:
+        """Fractional table position of ``E0`` (per pixel), float32; -inf where ``E0 <= 0``."""
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = np.log(e0)
+        u -= np.float32(self.a)
+        u *= np.float32(self.s)
+        return u
+
+    def at(self, base: np.ndarray, t: float) -> np.ndarray:
+        """``qvar(E0 t)``."""
+        off = np.float32(np.log(t) * self.s)
+        idx = base + off
+        np.clip(idx, 0, self.N - 1, out=idx)
+        return np.take(self.table, np.rint(idx).astype(np.int32))
+
+
+def _merge_noise_channel(planes, t, lut_c, valid_t, k: float, read_noise: float, qv):
+    """Inverse-variance merge of one channel (module docstring), two passes over the Q frames:
+    ``E0 = sum m_j X_j / sum m_j t_j``, then ``w_j = m_j t_j^2 / Var(E0 t_j)``."""
+    h, w = planes[0].shape
+    xv = (np.asarray(lut_c, np.float32) * valid_t).astype(np.float32)
+    num0 = np.zeros((h, w), np.float32)
+    den0 = np.zeros((h, w), np.float32)
+    for j, pl in enumerate(planes):
+        num0 += _table(xv, pl)
+        den0 += _table(valid_t * np.float32(t[j]), pl)
+    ok0 = den0 > 0
+    e0 = np.divide(num0, den0, out=np.zeros_like(num0), where=ok0)
+    inv_k = np.float32(1.0 / k)
+    c0 = np.float32((read_noise / k) ** 2 + (1.0 / 12.0 if qv is None else 0.0))
+    num = np.zeros((h, w), np.float32)
+    wsum = np.zeros((h, w), np.float32)
+    if qv is not None:
+        base = qv.base(e0)
+        positive = e0 > 0
+        all_positive = bool(positive.all())
+    for j, pl in enumerate(planes):
+        tj = np.float32(t[j])
+        var = e0 * (tj * inv_k)
+        var += c0
+        if qv is not None:
+            qj = qv.at(base, float(t[j]))
+            var += qj if all_positive else np.where(positive, qj, qv.low)
+        # w_j = m_j t_j^2 / var;  contribution w_j X_j / t_j = m_j X_j t_j / var
+        inv_var = np.float32(1.0) / var
+        wsum += _table(valid_t * (tj * tj), pl) * inv_var
+        num += _table(xv * tj, pl) * inv_var
+    ok = wsum > 0
+    e = np.divide(num, wsum, out=np.zeros_like(num), where=ok)
+    var_e = np.divide(np.float32(1.0), wsum, out=np.full_like(wsum, np.inf), where=ok)
+    return e, var_e
+
+
+def _merge_hat_channel(planes, t, lut_c, valid_t, response, cc):
+    """Debevec & Malik's hat merge of one channel (``_merge_hat`` on per-channel planes)."""
+    f = np.stack(planes)[..., None]
+    x = np.asarray(lut_c, np.float32)[f]
+    t32 = t.astype(np.float32).reshape(-1, 1, 1, 1)
+    valid = valid_t[f] > 0
+    e, wsum = _merge_hat(f, x, t32, valid, response)
+    return e[..., 0], wsum[..., 0]
 
 
 def _merge_hat(f, x, t32, valid, response):

@@ -1004,34 +1004,88 @@ def aggregate_focus(point_volume, images, window: int = 9, *, sigma_range: float
     r = win // 2
     if r == 0:
         return f.copy()
-    p, h, w = f.shape
-    pad = ((0, 0), (r, r), (r, r))
-    fp = np.pad(f, pad, mode="symmetric")
-    gp = np.pad(g, pad, mode="symmetric")
-    num = f.copy()
-    den = np.ones_like(f)
-    inv = np.float32(-0.5 / float(sigma_range) ** 2)
-    # offsets o = (dy, dx) with o > 0 in raster order; -o is handled with the same weights
+    inv = -0.5 / float(sigma_range) ** 2
+    out = np.empty_like(f)
+
+    def one(k):
+        out[k] = aggregate_slice(f[k], g[k], r, inv)
+
+    _parallel(one, range(f.shape[0]))
+    return out
+
+
+_STRIP_ROWS = 48  # rows per strip of aggregate_slice: the strip's arrays stay in the L2 cache
+
+
+def aggregate_slice(f: np.ndarray, g: np.ndarray, r: int, inv: float) -> np.ndarray:
+    """:func:`aggregate_focus` of one slice: ``f`` its point measure, ``g`` its image (both
+    (H, W) float32), window ``2 r + 1``, ``inv = -1 / (2 sigma_range^2)``.
+
+    OpenCV arithmetic (SIMD, no temporaries beyond one strip) over strips of
+    :data:`_STRIP_ROWS` rows of the reflect-padded slice; the same sums as the definition, in the
+    same order per pixel.
+    """
+    f = np.ascontiguousarray(f, np.float32)
+    g = np.ascontiguousarray(g, np.float32)
+    h, w = f.shape
+    fp = cv2.copyMakeBorder(f, r, r, r, r, cv2.BORDER_REFLECT)  # numpy's "symmetric"
+    gp = cv2.copyMakeBorder(g, r, r, r, r, cv2.BORDER_REFLECT)
+    out = np.empty_like(f)
+    for y0 in range(0, h, _STRIP_ROWS):
+        y1 = min(h, y0 + _STRIP_ROWS)
+        out[y0:y1] = _aggregate_strip(fp[y0:y1 + 2 * r], gp[y0:y1 + 2 * r], r, float(inv))
+    return out
+
+
+def _aggregate_strip(fp: np.ndarray, gp: np.ndarray, r: int, inv: float) -> np.ndarray:
+    hp, wp_ = gp.shape
+    h, w = hp - 2 * r, wp_ - 2 * r
+    num = fp[r:r + h, r:r + w].copy()
+    den = np.ones((h, w), np.float32)
+    # offsets o = (dy, dx) > 0 in raster order; -o uses the same pair weights, shifted
     for dy in range(0, r + 1):
         for dx in range(-r, r + 1):
             if dy == 0 and dx <= 0:
                 continue
-            # weight of every pair (q, q + o) of the padded grid (q over the overlap of both)
-            a = gp[:, 0:gp.shape[1] - dy, max(0, -dx):gp.shape[2] - max(0, dx)]
-            b = gp[:, dy:, max(0, dx):gp.shape[2] - max(0, -dx) if dx < 0 else gp.shape[2]]
-            d = a - b
-            wgt = np.exp(d * d * inv)
-            # neighbour x + o of image pixel x: the pair starts at q = x
-            qy, qx = r, r - max(0, -dx)
-            w_plus = wgt[:, qy:qy + h, qx:qx + w]
-            num += w_plus * fp[:, r + dy:r + dy + h, r + dx:r + dx + w]
-            den += w_plus
+            x0, x1 = max(0, -dx), wp_ - max(0, dx)
+            d = cv2.subtract(gp[0:hp - dy, x0:x1], gp[dy:hp, x0 + dx:x1 + dx])  # pair (q, q + o)
+            wgt = cv2.exp(cv2.multiply(d, d, scale=inv))
+            # neighbour x + o of pixel x: the pair starts at q = x
+            qx = r - x0
+            w_plus = wgt[r:r + h, qx:qx + w]
+            cv2.accumulateProduct(w_plus, fp[r + dy:r + dy + h, r + dx:r + dx + w], num)
+            cv2.accumulate(w_plus, den)
             # neighbour x - o: the pair (x - o, x) starts at q = x - o
-            qy, qx = r - dy, r - dx - max(0, -dx)
-            w_minus = wgt[:, qy:qy + h, qx:qx + w]
-            num += w_minus * fp[:, r - dy:r - dy + h, r - dx:r - dx + w]
-            den += w_minus
-    return (num / den).astype(np.float32)
+            qx = r - dx - x0
+            w_minus = wgt[r - dy:r - dy + h, qx:qx + w]
+            cv2.accumulateProduct(w_minus, fp[r - dy:r - dy + h, r - dx:r - dx + w], num)
+            cv2.accumulate(w_minus, den)
+    return cv2.divide(num, den)
+
+
+def _parallel(fn, items, workers: int | None = None) -> None:
+    """``fn(item)`` for every item on a small thread pool (OpenCV releases the GIL)."""
+    items = list(items)
+    n = min(len(items), workers or _workers())
+    if n <= 1:
+        for it in items:
+            fn(it)
+        return
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(n) as ex:
+        for _ in ex.map(fn, items):
+            pass
+
+
+def _workers() -> int:
+    import os
+
+    try:
+        n = len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        n = os.cpu_count() or 1
+    return max(1, min(4, n))
 
 
 POINT_OPERATORS = frozenset({"SML", "LAPM", "LAPE", "LAPD", "TENG", "GRAE", "GRAS", "GRAT", "BREN"})
