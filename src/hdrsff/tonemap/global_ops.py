@@ -39,7 +39,8 @@ Conventions (spec section 2.1):
   its automatic white point or Ferwerda, can exceed 1 and are clipped by the encoding).  Drago's
   default encoding is HT ``GammaDrago`` (``"rec709"``), the others ``GammaTMO(.., 2.2)``.
 * HT quantiles are ``MaxQuart`` (sort, take element ``round(n p)``, 1-based): :func:`ht_quantile`.
-  HT's ``logMean`` is ``exp(mean(ln(L + 1e-6)))``: :func:`log_mean`.
+  HT's ``logMean`` is ``exp(mean(ln(L + 1e-6)))``: :func:`log_mean`.  Both, and Reinhard's key and
+  white point, are :mod:`hdrsff.tonemap._ht`'s, shared with :mod:`.local_ops`.
 * Non-finite results are set to 0, as HT's ``RemoveSpecials``; an all-black image maps to 0.
 
 Absolute luminance.  Ferwerda, Tumblin-Rushmeier and Ward's global operator model the eye and
@@ -61,12 +62,11 @@ import math
 import cv2
 import numpy as np
 
+from ._ht import HT_LOGMEAN_DELTA, log_mean, reinhard_alpha, reinhard_white_point
+from ._ht import max_quart as ht_quantile
+from ._ht import stat_values
 from .basic import as_mask, luminance, masked_values, stack_quantiles
 from .registry import register
-
-HT_LOGMEAN_DELTA = 1e-6
-"""Offset of HT ``Tmo/util/logMean.m``: ``exp(mean(ln(L + delta)))``.  (``shared/spec/hdr.md``
-2.1 writes 1e-8; every stored HT-old revision of ``logMean.m`` we read uses 1e-6.)"""
 
 FERWERDA_RGB = (1.05, 0.97, 1.27)
 """Ferwerda's scotopic (rod) colour vector ``v`` in HT ``FerwerdaTMO.m`` (grey images use 1)."""
@@ -78,53 +78,9 @@ _TINY = float(np.finfo(np.float32).tiny)
 
 
 # --------------------------------------------------------------------------------------------
-# Statistics shared by the HT operators
+# Small helpers (the HT statistics -- MaxQuart, logMean, Reinhard's key and white point --
+# live in :mod:`._ht`, shared with the local operators)
 # --------------------------------------------------------------------------------------------
-def _values(lum: np.ndarray, mask) -> np.ndarray:
-    """The luminance values the statistics use: all of ``lum``, or those inside ``mask`` (same shape)."""
-    lum = np.asarray(lum)
-    if mask is None:
-        return lum.reshape(-1)
-    m = np.asarray(mask, dtype=bool)
-    if m.shape != lum.shape:
-        raise ValueError(f"mask of shape {m.shape} does not match the slice {lum.shape}")
-    if not m.any():
-        raise ValueError("mask selects no pixel")
-    return lum[m]
-
-
-def ht_quantile(values, p: float) -> float:
-    """The ``p`` quantile as HT ``util/MaxQuart.m`` takes it: sort, element ``round(n p)`` (1-based).
-
-    Parameters
-    ----------
-    values : array_like
-        Any shape (flattened).
-    p : float
-        Fraction in [0, 1] (clamped, as ``MaxQuart``).
-
-    Returns
-    -------
-    float
-        ``sorted(values)[clip(round(n p), 1, n) - 1]`` with MATLAB rounding (half away from
-        zero), found with :func:`numpy.partition` (no full sort).
-    """
-    v = np.asarray(values).reshape(-1)
-    if v.size == 0:
-        raise ValueError("ht_quantile of an empty array")
-    p = min(max(float(p), 0.0), 1.0)
-    idx = min(max(int(math.floor(v.size * p + 0.5)), 1), v.size) - 1
-    return float(np.partition(v, idx)[idx])
-
-
-def log_mean(values, delta: float = HT_LOGMEAN_DELTA) -> float:
-    """HT ``Tmo/util/logMean.m``: the log-average ``exp(mean(ln(L + delta)))``, accumulated in float64."""
-    v = np.asarray(values, dtype=np.float32).reshape(-1)
-    if v.size == 0:
-        raise ValueError("log_mean of an empty array")
-    return float(np.exp(np.mean(np.log(np.maximum(v, 0) + np.float32(delta)), dtype=np.float64)))
-
-
 def _clean(y) -> np.ndarray:
     """float32 copy with NaN / +-Inf set to 0 (HT ``RemoveSpecials``)."""
     y = np.asarray(y, dtype=np.float32)
@@ -242,7 +198,7 @@ def drago_tonemap(lum, *, mask=None, ld_max: float = 100.0, bias: float = 0.85, 
     lum = _frame_lum(lum)
     if not 0 < bias <= 1:
         raise ValueError(f"bias must lie in (0, 1], got {bias}")
-    v = _values(lum, mask)
+    v = stat_values(lum, mask)
     lmax = float(v.max()) if l_max is None else float(l_max)
     if not lmax > 0:
         return np.zeros(lum.shape, np.float32)
@@ -332,7 +288,7 @@ def ferwerda_tonemap(img, *, mask=None, ld_max: float = 100.0, l_da: float | Non
         raise ValueError(f"ferwerda needs one (H, W) or (H, W, 3) slice, got shape {x.shape}")
     lum = luminance(x, colour=True) if colour else x
     lda = float(ld_max) / 2.0 if l_da is None else float(l_da)
-    lwa = ht_quantile(_values(lum, mask), 0.999) / 2.0 if l_wa is None else float(l_wa)
+    lwa = ht_quantile(stat_values(lum, mask), 0.999) / 2.0 if l_wa is None else float(l_wa)
     m_r = tp_ferwerda(lda) / tp_ferwerda(lwa)
     m_c = ts_ferwerda(lda) / ts_ferwerda(lwa)
     k = min(max((1.0 - (lwa / 2.0 - 0.01) / (10.0 - 0.01)) ** 2, 0.0), 1.0)
@@ -375,7 +331,7 @@ def logarithmic_tonemap(lum, *, mask=None, q: float = 1.0, k: float = 1.0) -> np
     """
     lum = _frame_lum(lum)
     q, k = max(float(q), 1.0), max(float(k), 1.0)
-    lmax = float(_values(lum, mask).max())
+    lmax = float(stat_values(lum, mask).max())
     if not lmax > 0:
         return np.zeros(lum.shape, np.float32)
     den = math.log10(1.0 + lmax * k)
@@ -407,7 +363,7 @@ def normalize_tonemap(lum, *, mask=None, robust: bool = True) -> np.ndarray:
     encoding).
     """
     lum = _frame_lum(lum)
-    v = _values(lum, mask)
+    v = stat_values(lum, mask)
     top = ht_quantile(v, 0.999) if robust else float(v.max())
     if not top > 0:
         return np.zeros(lum.shape, np.float32)
@@ -417,37 +373,6 @@ def normalize_tonemap(lum, *, mask=None, robust: bool = True) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 # Reinhard et al. 2002, global
 # --------------------------------------------------------------------------------------------
-def _log2_range(v: np.ndarray) -> tuple[float, float]:
-    lmin = ht_quantile(v, 0.01)
-    lmax = ht_quantile(v, 0.99)
-    return math.log2(lmin + 1e-9), math.log2(lmax + 1e-9)
-
-
-def reinhard_alpha(values) -> float:
-    """Automatic key, HT ``Tmo/util/ReinhardAlpha.m`` (Reinhard 2002, JGT, "parameter estimation").
-
-    ``alpha = 0.18 * 4^((2 log2 Lav - log2 Lmin - log2 Lmax) / (log2 Lmax - log2 Lmin))`` with
-    ``Lav = logMean(L)`` and ``Lmin``, ``Lmax`` the 1 % and 99 % ``MaxQuart`` quantiles (each
-    ``+ 1e-9`` inside the log).  An image without range (``Lmin = Lmax``) gets 0.18.
-    """
-    v = np.asarray(values, dtype=np.float32).reshape(-1)
-    lo, hi = _log2_range(v)
-    if not hi > lo:
-        return 0.18
-    lav = math.log2(log_mean(v) + 1e-9)
-    return 0.18 * 4.0 ** ((2.0 * lav - lo - hi) / (hi - lo))
-
-
-def reinhard_white_point(values) -> float:
-    """Automatic white point, HT ``Tmo/util/ReinhardWhitePoint.m``: ``1.5 * 2^(log2 Lmax - log2 Lmin - 5)``.
-
-    ``Lmin``, ``Lmax`` as in :func:`reinhard_alpha`.
-    """
-    v = np.asarray(values, dtype=np.float32).reshape(-1)
-    lo, hi = _log2_range(v)
-    return 1.5 * 2.0 ** (hi - lo - 5.0)
-
-
 @register("reinhard", kind="frame", channels="luminance", encoding="gamma", family="global",
           aliases=("reinhard02", "reinhardtmo", "reinhard-global"))
 def reinhard_tonemap(lum, *, mask=None, alpha: float | None = None, white: float | None = None) -> np.ndarray:
@@ -484,7 +409,7 @@ def reinhard_tonemap(lum, *, mask=None, alpha: float | None = None, white: float
     used the 11 % quantile for ``Lmin`` in the key estimate; the spec's 1 % is used here.
     """
     lum = _frame_lum(lum)
-    v = _values(lum, mask)
+    v = stat_values(lum, mask)
     if not (v > 0).any():
         return np.zeros(lum.shape, np.float32)
     a = reinhard_alpha(v) if alpha is None else float(alpha)
@@ -543,7 +468,7 @@ def schlick_tonemap(lum, *, mask=None, mode: str = "nonuniform", p: float = 200.
     lum = _frame_lum(lum)
     if mode not in SCHLICK_MODES:
         raise ValueError(f"mode must be one of {SCHLICK_MODES}, not {mode!r}")
-    v = _values(lum, mask)
+    v = stat_values(lum, mask)
     lmax = float(v.max())
     if not lmax > 0:
         return np.zeros(lum.shape, np.float32)
@@ -615,7 +540,7 @@ def tumblin_rushmeier_tonemap(lum, *, mask=None, l_da: float = 20.0, ld_max: flo
     if not (l_da > 0 and ld_max > 0 and c_max > 0):
         raise ValueError("l_da, ld_max and c_max must be positive")
     if l_wa is None:
-        v = _values(lum, mask)
+        v = stat_values(lum, mask)
         lwa = float(np.exp(np.mean(np.log(v + np.float32(TUMBLIN_DELTA)), dtype=np.float64)))
     else:
         lwa = float(l_wa)
@@ -658,7 +583,7 @@ def ward_global_tonemap(lum, *, mask=None, ld_max: float = 100.0) -> np.ndarray:
     """
     lum = _frame_lum(lum)
     ld_max = 100.0 if ld_max < 0 else float(ld_max)
-    v = _values(lum, mask)
+    v = stat_values(lum, mask)
     if not (v > 0).any():
         return np.zeros(lum.shape, np.float32)
     lwa = log_mean(v)

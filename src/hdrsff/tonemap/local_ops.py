@@ -21,8 +21,9 @@ gamma-encodes with 2.2 (HT ``GammaTMO``, spec section 2.1)):
 Shared pieces: :func:`bilateral_filter` (a bilateral grid, Paris & Durand 2006 / Chen et al.
 2007, the structure of HT ``util/bilateralFilter.m``; ``cv2.bilateralFilter`` is far too slow at
 the spatial sigmas used here, ``cv2.ximgproc`` is not in opencv-python-headless), HT's
-``MaxQuart`` quantile (:func:`max_quart`), ``logMean`` (:func:`log_mean`), Ashikhmin's TVI
-(:func:`tvi_ashikhmin`) and the Reinhard key / white-point estimates.
+``MaxQuart`` quantile (:func:`max_quart`), ``logMean`` (:func:`log_mean`) and the Reinhard key /
+white-point estimates (these from :mod:`hdrsff.tonemap._ht`, shared with :mod:`.global_ops`),
+Ashikhmin's TVI (:func:`tvi_ashikhmin`).
 
 OpenCV's Durand (``cv2.xphoto.createTonemapDurand``) needs opencv-contrib, which is not
 installed, so there is no OpenCV cross-check for ``durand``; none of these four operators has a
@@ -37,6 +38,10 @@ import cv2
 import numpy as np
 from scipy import ndimage as ndi
 
+from ._ht import log_mean, max_quart
+from ._ht import reinhard_alpha as _reinhard_alpha
+from ._ht import reinhard_white_point as _reinhard_white
+from ._ht import stat_values
 from .registry import register
 
 __all__ = [
@@ -56,45 +61,6 @@ def _as_frame(lum, name: str) -> np.ndarray:
     if not np.isfinite(a).all():
         raise ValueError(f"{name}: luminance contains NaN or infinite values")
     return np.maximum(a, 0) if (a < 0).any() else a
-
-
-def _stat_values(a: np.ndarray, mask) -> np.ndarray:
-    """The pixels statistics are taken over: all of ``a``, or those inside the (H, W) ``mask``."""
-    if mask is None:
-        return a.reshape(-1)
-    m = np.asarray(mask).astype(bool, copy=False)
-    if m.shape != a.shape:
-        raise ValueError(f"mask of shape {m.shape} does not match the frame {a.shape}")
-    if not m.any():
-        raise ValueError("mask selects no pixel")
-    return a[m]
-
-
-def max_quart(values, p: float) -> float:
-    """HT ``util/MaxQuart.m``: the ``p`` quantile by sorting, element ``round(n p)`` (1-based).
-
-    ``round`` is MATLAB's (half away from zero) and the index is clamped to ``[1, n]``; no
-    interpolation between order statistics (spec section 2.1).
-    """
-    v = np.asarray(values).reshape(-1)
-    n = v.size
-    if n == 0:
-        raise ValueError("max_quart of an empty array")
-    if not 0.0 <= p <= 1.0:
-        raise ValueError(f"p must be in [0, 1], got {p}")
-    k = min(max(int(math.floor(n * p + 0.5)), 1), n) - 1
-    return float(np.partition(v, k)[k])
-
-
-def log_mean(values, delta: float = 1e-6) -> float:
-    """HT ``Tmo/util/logMean.m``: geometric mean ``exp(mean(ln(L + delta)))`` (float64 sum).
-
-    ``delta = 1e-6`` as in the HT ``logMean.m`` code (spec section 2.1 writes 1e-8); the same
-    value as :func:`hdrsff.tonemap.global_ops.log_mean`, so ``reinhard`` and
-    ``reinhard-bilateral`` share their statistics.
-    """
-    v = np.asarray(values, dtype=np.float64).reshape(-1)
-    return float(np.exp(np.mean(np.log(v + delta))))
 
 
 def _safe_ratio(num: np.ndarray, den: np.ndarray) -> np.ndarray:
@@ -362,7 +328,7 @@ def ashikhmin_tonemap(lum, *, mask=None, ld_max: float = 100.0, local: bool = Tr
         l_a, detail = ashikhmin_adaptation(L, s_max=s_max, threshold=threshold)
     else:
         l_a, detail = L, None
-    vals = _stat_values(l_a, mask)
+    vals = stat_values(l_a, mask)
     c_min = float(tvi_ashikhmin(np.float32(max_quart(vals, q_lo))))
     c_max = float(tvi_ashikhmin(np.float32(max_quart(vals, q_hi))))
     span = c_max - c_min
@@ -452,7 +418,7 @@ def durand_tonemap(lum, *, mask=None, target_contrast: float = 5.0, sigma_s: flo
         raise ValueError(f"target_contrast must be positive, got {target_contrast}")
     base, detail = durand_decompose(L, sigma_s=sigma_s, sigma_r=sigma_r, eps=eps)
     lb = np.log10(base + np.float32(eps))
-    vals = _stat_values(lb, mask)
+    vals = stat_values(lb, mask)
     b_max, b_min = float(vals.max()), float(vals.min())
     cf = math.log10(target_contrast) / (b_max - b_min) if b_max - b_min > FLAT_DECADES else 1.0
     ld = detail * np.power(np.float32(10.0), np.float32(cf) * (lb - np.float32(b_max))) - np.float32(eps)
@@ -567,7 +533,7 @@ def krawczyk_frameworks(lum, *, mask=None, n_bins: int = 256, delta: float = 1e-
     if n_bins < 2:
         raise ValueError(f"n_bins must be >= 2, got {n_bins}")
     y = np.log10(L + np.float32(delta))
-    yv = _stat_values(y, mask).astype(np.float64)
+    yv = stat_values(y, mask).astype(np.float64)
     lo, hi = float(yv.min()), float(yv.max())
     if hi > lo:
         step = (hi - lo) / (n_bins - 1)
@@ -690,24 +656,6 @@ def krawczyk_tonemap(lum, *, mask=None, n_bins: int = 256, delta: float = 1e-6, 
 # --------------------------------------------------------------------------------------------
 # Reinhard et al. 2002 with a bilateral adaptation luminance (HT-old ReinhardBilTMO)
 # --------------------------------------------------------------------------------------------
-def _reinhard_alpha(vals: np.ndarray) -> float:
-    """HT ``Tmo/util/ReinhardAlpha.m`` (Reinhard 2002 JGT key estimate, spec section 2.2 op. 10)."""
-    l_max = max_quart(vals, 0.99)
-    l_min = max_quart(vals, 0.01)
-    log2_max, log2_min = math.log2(l_max + 1e-9), math.log2(l_min + 1e-9)
-    log2_av = math.log2(log_mean(vals) + 1e-9)
-    if not log2_max > log2_min:
-        return 0.18
-    return 0.18 * 4.0 ** ((2.0 * log2_av - log2_min - log2_max) / (log2_max - log2_min))
-
-
-def _reinhard_white(vals: np.ndarray) -> float:
-    """HT ``Tmo/util/ReinhardWhitePoint.m``: ``1.5 * 2^(log2 L_max - log2 L_min - 5)``."""
-    l_max = max_quart(vals, 0.99)
-    l_min = max_quart(vals, 0.01)
-    return 1.5 * 2.0 ** (math.log2(l_max + 1e-9) - math.log2(l_min + 1e-9) - 5.0)
-
-
 @register("reinhard-bilateral", kind="frame", channels="luminance", encoding="gamma", family="local",
           aliases=("reinhardbiltmo", "reinhard-bil", "reinhardbil"))
 def reinhard_bilateral_tonemap(lum, *, mask=None, alpha: float | None = None, white: float | None = None,
@@ -750,7 +698,7 @@ def reinhard_bilateral_tonemap(lum, *, mask=None, alpha: float | None = None, wh
     (1 %, 99 %; one HT-old revision of ``ReinhardWhitePoint.m`` reads 11 %, HT-new uses min/max).
     """
     L = _as_frame(lum, "reinhard_bilateral_tonemap")
-    vals = _stat_values(L, mask)
+    vals = stat_values(L, mask)
     a = _reinhard_alpha(vals) if alpha is None else float(alpha)
     wp = _reinhard_white(vals) if white is None else float(white)
     if not (a > 0 and wp > 0):
