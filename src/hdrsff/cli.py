@@ -66,6 +66,7 @@ def reconstruct(
 
     if out_dir.exists() and not out_dir.is_dir():
         raise HdrsffError(f"{out_dir}: exists and is not a folder (--out must be a folder)")
+    _preload(report=not no_report, mesh=not no_mesh and mesh_format != "ply")
     with Progress(
         TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
         console=err, transient=True, disable=quiet,
@@ -94,6 +95,28 @@ def reconstruct(
             f"depth {s['depth_um']['min']:.2f} .. {s['depth_um']['max']:.2f} µm, "
             f"{100 * s['reliable_fraction']:.1f} % reliable; wrote {len(paths)} files to {out_dir}"
         )
+
+
+def _preload(*, report: bool, mesh: bool) -> None:
+    """Import the output libraries (plotly, matplotlib for the report; trimesh for STL/OBJ) in a
+    background thread while the stack is processed: their imports take ~0.3-0.6 s each and the
+    compute stages spend most of their time in NumPy / OpenCV code that releases the GIL."""
+    import threading
+
+    mods = (["plotly.graph_objects", "plotly.io", "matplotlib"] if report else []) + (["trimesh"] if mesh else [])
+    if not mods:
+        return
+
+    def load():
+        import importlib
+
+        for m in mods:
+            try:
+                importlib.import_module(m)
+            except Exception:  # noqa: BLE001 - the stage that needs it reports the problem
+                pass
+
+    threading.Thread(target=load, name="hdrsff-preload", daemon=True).start()
 
 
 @app.command()

@@ -104,11 +104,21 @@ def hdr_stage(stack, *, response=None, tonemap: str = DEFAULT_TONEMAP, response_
     radiance = np.empty(shape, np.float32)
     saturated = np.empty((P, H, W), bool)
     with timer("merge"):
-        for k in range(P):
+        done = [0]
+
+        def merge_one(k):
             m = merge_bracket(brackets[k], exposures[k], response)
             radiance[k] = m.radiance
             saturated[k] = m.saturated
-            progress("merging", k + 1, P)
+
+        from .focus.depth import _workers
+
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(_workers()) as ex:  # NumPy / OpenCV release the GIL
+            for _ in ex.map(merge_one, range(P)):
+                done[0] += 1
+                progress("merging", done[0], P)
     thumb = list(brackets[stack.reference_index])
     from .tonemap import get as get_tonemapper
 
@@ -423,20 +433,24 @@ def reconstruct(
 
         with timer("align"):
             volume = warp_volume(volume, alignment)
-            grey = apply_alignment(grey, alignment)
-            if colour is not None:
-                colour = apply_alignment(colour, alignment)
+            # the images the all-in-focus image is composed of (display images: bicubic is
+            # enough); the reference slice's own grid is the output grid, so the guide of the
+            # depth fill needs no warp.  hdr.radiance / hdr.saturated stay on each slice's grid
+            # (hdr.alignment says so; write_outputs registers the radiance it saves).
+            cubic = 2  # cv2.INTER_CUBIC
             if hdr is not None:
-                hdr.radiance = apply_alignment(hdr.radiance, alignment)
-                hdr.display = colour if colour is not None else apply_alignment(hdr.display, alignment)
-                hdr.saturated = apply_alignment(hdr.saturated.view(np.uint8), alignment,
-                                                interpolation=0).astype(bool)  # nearest
+                hdr.display = apply_alignment(hdr.display, alignment, interpolation=cubic)
                 hdr.focus = None
+                colour = hdr.display if colour is not None else None
                 # brightness gains of the display images, for the all-in-focus image
                 alignment.gain = normalise_brightness(hdr.display, alignment, aligned=True, max_size=256)
+            elif colour is not None:
+                colour = apply_alignment(colour, alignment, interpolation=cubic)
+            else:
+                grey = apply_alignment(grey, alignment, interpolation=cubic)
 
     z = stack.z.astype(np.float64)
-    ref = grey[stack.reference_index]
+    ref = grey[stack.reference_index]  # the reference slice's map is the identity: native = output grid
     with timer("depth"):
         kw = dict(interpolation=interpolation, window=window, median=median, guide=ref)
         if threshold_db is not None:
@@ -452,7 +466,8 @@ def reconstruct(
             result.reliable &= alignment.coverage
             result.depth = fill_unreliable(index_to_z(result.subslice, z), result.reliable, ref, median=median)
     with timer("fusion"):
-        images = colour if colour is not None else grey
+        # HDR: the display images (registered above when aligned), not the log-encoded focus images
+        images = colour if colour is not None else (hdr.display if hdr is not None else grey)
         if alignment is not None and (np.asarray(alignment.gain) != 1).any() and images.min() >= 0:
             images = images * np.asarray(alignment.gain, np.float32).reshape((-1,) + (1,) * (images.ndim - 1))
         aif = np.clip(all_in_focus(images, volume, result), 0, 1) if images is not grey else \
@@ -529,6 +544,12 @@ def _write_hdr_extras(rec: Reconstruction, out: Path, save_radiance: bool, save_
         return paths
     if save_radiance:
         paths["radiance"] = out / "radiance.tiff"
+        if hdr.alignment is not None:  # hdr.radiance is on each slice's own grid
+            from .align import apply_alignment
+
+            hdr.radiance = apply_alignment(hdr.radiance, hdr.alignment)
+            hdr.saturated = apply_alignment(hdr.saturated.view(np.uint8), hdr.alignment, interpolation=0).astype(bool)
+            hdr.alignment = None
         hio.write_tiff(paths["radiance"], hdr.radiance, description="hdrsff relative radiance per slice (z, y, x[, c])")
         d = out / "radiance"
         d.mkdir(exist_ok=True)

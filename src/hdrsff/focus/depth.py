@@ -754,7 +754,25 @@ BIMODAL_SEPARATION = 2
 """Slices between the argmax and a second maximum for it to count as a separate peak."""
 
 
-def bimodal(volume, index=None, ratio: float = BIMODAL_RATIO, separation: int = BIMODAL_SEPARATION) -> np.ndarray:
+def median_z(volume) -> np.ndarray:
+    """Median of every focus curve, ``median_p F[p, y, x]`` (float32 (H, W)); equal to
+    ``np.median(volume, axis=0)``, computed by sorting column blocks that fit the cache (2-3x faster
+    than NumPy's partition along the strided first axis)."""
+    v = _check_volume(volume)
+    p = v.shape[0]
+    flat = v.reshape(p, -1)
+    out = np.empty(flat.shape[1], np.float32)
+    lo, hi = (p - 1) // 2, p // 2
+    step = 1 << 16
+    for s0 in range(0, flat.shape[1], step):
+        blk = np.sort(flat[:, s0:s0 + step], axis=0)
+        np.add(blk[lo], blk[hi], out=out[s0:s0 + step])
+    out *= np.float32(0.5)
+    return out.reshape(v.shape[1:])
+
+
+def bimodal(volume, index=None, ratio: float = BIMODAL_RATIO, separation: int = BIMODAL_SEPARATION, *,
+            median=None) -> np.ndarray:
     """Pixels whose focus curve has two distinct peaks.
 
     Heights are taken above the curve's floor, ``G = F - median_p(F)``: true where ``G`` has a local
@@ -777,6 +795,8 @@ def bimodal(volume, index=None, ratio: float = BIMODAL_RATIO, separation: int = 
         Height of the second maximum relative to the peak.
     separation : int
         Smallest distance (slices) between the two maxima.
+    median : (H, W) array, optional
+        :func:`median_z` of the volume, if the caller has it.
 
     Returns
     -------
@@ -787,7 +807,7 @@ def bimodal(volume, index=None, ratio: float = BIMODAL_RATIO, separation: int = 
     idx = np.argmax(v, axis=0) if index is None else np.asarray(index).astype(np.intp)
     if p < 3:
         return np.zeros(v.shape[1:], bool)
-    v = v - np.median(v, axis=0)[None]
+    v = v - (median_z(v) if median is None else np.asarray(median, np.float32))[None]
     peak = _take(v, idx)
     k = np.arange(p, dtype=np.intp)[:, None, None]
     locmax = np.empty(v.shape, bool)
@@ -831,13 +851,13 @@ def _finish(volume, z, index, *, interpolation, window, median, threshold_db, fi
     peak = volume.max(axis=0)
     reliable = valid & (r >= thr)
     index = np.asarray(index)
+    med = median_z(volume) if p >= 3 and (end_prominence is not None or bimodal_ratio is not None) else None
     if end_prominence is not None and p >= 3:
         end = (index == 0) | (index == p - 1)
         if end.any():
-            med = np.median(volume, axis=0)
             reliable &= ~end | (peak >= np.float32(end_prominence) * med)
     if bimodal_ratio is not None and p >= 3:
-        reliable &= ~bimodal(volume, index, bimodal_ratio)
+        reliable &= ~bimodal(volume, index, bimodal_ratio, median=med)
     if peak_floor_db is not None and reliable.any():
         ref = float(np.percentile(peak, 90))
         reliable &= peak >= np.float32(ref * 10.0 ** (-float(peak_floor_db) / 20.0))
