@@ -58,6 +58,10 @@ def reconstruct(
     x3p: bool = typer.Option(False, "--x3p", help="Also write surface.x3p (ISO 5436-2) for metrology software."),
     no_report: bool = typer.Option(False, "--no-report", help="Do not write report.html."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+    follow: bool = typer.Option(False, "--follow", help="Process the slices as they are written (a growing manifest, or a folder with --z-step) and finish when --slices have arrived or nothing new came for --follow-timeout s. Implies --stream."),
+    stream: bool = typer.Option(False, "--stream", help="Streaming reconstruction: every slice processed once as it is read, memory independent of the number of slices (3-point peak fit, no segmentation)."),
+    slices: Optional[int] = typer.Option(None, "--slices", help="--follow: number of slices to expect."),
+    follow_timeout: float = typer.Option(10.0, "--follow-timeout", help="--follow: seconds without a new image that end the stack."),
 ):
     """Reconstruct depth, reliability and the all-in-focus image from a focal stack."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -76,11 +80,29 @@ def reconstruct(
         def progress(stage, done, total):
             bar.update(task, description=stage, completed=done, total=total)
 
-        rec = pipeline.reconstruct(
-            stack, focus=focus, window=window, method=method, aggregation=aggregation, interpolation=interpolation,
-            median=median, threshold_db=threshold_db, z_step=z_step, pattern=glob, bracket=bracket, align=align, align_model=align_model, segment=segment, grabcut=grabcut, tonemap=tonemap, response=response,
-            response_method=response_method, progress=progress,
-        )
+        if follow or stream:
+            from . import io as hio
+            from . import stream as streaming
+            from .response import Response
+
+            resp = Response.from_csv(response) if response is not None else None
+            if follow:
+                src = streaming.follow(stack, z_step=z_step, bracket=bracket, pattern=glob, slices=slices,
+                                       timeout_s=follow_timeout)
+            else:
+                kw = {"pattern": glob} if glob else {}
+                if bracket != 1:
+                    kw["bracket"] = bracket
+                src = streaming.stack_slices(hio.load_stack(stack, z_step=z_step, **kw))
+            rec = streaming.reconstruct_stream(src, focus=focus, window=window, response=resp, align=align,
+                                               align_model=align_model, progress=progress, source=stack)
+        else:
+            rec = pipeline.reconstruct(
+                stack, focus=focus, window=window, method=method, aggregation=aggregation,
+                interpolation=interpolation, median=median, threshold_db=threshold_db, z_step=z_step, pattern=glob,
+                bracket=bracket, align=align, align_model=align_model, segment=segment, grabcut=grabcut,
+                tonemap=tonemap, response=response, response_method=response_method, progress=progress,
+            )
         bar.update(task, description="writing")
         if mesh_format not in ("ply", "stl", "obj"):
             raise HdrsffError(f"--mesh-format must be ply, stl or obj, not {mesh_format!r}")

@@ -460,6 +460,10 @@ class StreamingLocal:
         Refine the quantiles as slices arrive.
     stats : LocalStats, optional
         Fixed statistics (``first_look`` may then be empty).
+    focus : bool
+        Also return each slice's focus image, :func:`log_encode` of the same tone-mapped
+        luminance (what :func:`sff_stack` gives offline): the outputs are then
+        ``(index, V, focus)``.
     display_gamma, saturation : float
         Display encoding ``V = Y^(1/display_gamma)`` and colour exponent, as
         :func:`hdrsff.tonemap.tonemap_stack`.
@@ -473,8 +477,9 @@ class StreamingLocal:
                  refine: bool = True, stats: LocalStats | None = None, display_gamma: float = 2.2,
                  saturation: float = 1.0, eps_rel: float = 1e-6, radius: int | None = None, eps_g: float = 0.16,
                  sigma_z: float = 1.5, truncate: float = 3.0, q_lo: float = 0.005, q_hi: float = 0.995,
-                 target_range: float = 2.0, detail_gain: float = 1.0):
+                 target_range: float = 2.0, detail_gain: float = 1.0, focus: bool = False):
         _check_params(sigma_z, truncate, eps_g, detail_gain, eps_rel)
+        self.focus = bool(focus)
         if not 0.0 <= q_lo < q_hi <= 1.0:
             raise ValueError(f"need 0 <= q_lo < q_hi <= 1, got q_lo={q_lo}, q_hi={q_hi}")
         self.sigma_z, self.truncate = float(sigma_z), float(truncate)
@@ -559,8 +564,11 @@ class StreamingLocal:
         y = compose(l, bz, self._stats.p_hi, self._stats.compression, self.detail_gain)
         for j in [j for j in self._bases if j < k + 1 - self.taps]:
             del self._bases[j]  # no later slice needs it
+        f = log_encode(y) if self.focus else None
         if rad.ndim == 3:
             y = restore_colour(rad, luminance(rad, colour=True), y, self.saturation)
+        if self.focus:
+            return k, encode(y, "gamma", self.display_gamma), f
         return k, encode(y, "gamma", self.display_gamma)
 
     # -- API ------------------------------------------------------------------------------

@@ -1,0 +1,485 @@
+"""Streaming reconstruction: every slice processed once, as it arrives (issue 7).
+
+:func:`reconstruct_stream` takes an iterator of slices -- ``(z_um, frames, exposures_s)``, e.g.
+from :func:`follow` watching a folder the acquisition is still writing (``hdrsff reconstruct
+--follow``) or from :func:`stack_slices` over a complete stack -- and does, per slice: merge the
+bracket (:func:`hdrsff.merge.merge_bracket`; the response is calibrated on the first slice's
+bracket unless given), tone-map it (:class:`hdrsff.tonemap.local.StreamingLocal`, FS-LTMO with
+the stack statistics from a first look at the first slice, refined as slices arrive, the base
+smoothed along z over a short look-ahead), register it to the previous slice
+(:func:`hdrsff.align.register_pair` on the radiance), measure focus on its own grid (edge-aware
+aggregation, :func:`hdrsff.focus.depth.aggregate_slice`) and fold the focus map into a
+:class:`StreamingDepth`.  What is kept between slices does not grow with their number: the
+running state of the per-pixel focus maximum, three display images for the all-in-focus image,
+the few slices the tone mapper's look-ahead holds, and the previous slice's radiance for the
+registration.
+
+Differences from :func:`hdrsff.pipeline.reconstruct` (the batch pipeline, which sees the whole
+stack): the peak is interpolated from three samples (Pertuz's ``gauss3P``; the batch fit adapts
+its support to the curve's width); the reliability is the peak-to-mean ratio of the focus curve
+in dB (Pertuz's fitting-error measure needs the whole curve); the registration is chained from
+slice to slice without the stack-wide fit of the magnification; there is no segmentation (the
+mask is the whole frame).  The outputs are on the reference (middle) slice's grid as formats.md
+requires.  ``benchmarks/bench_hdr.py`` measures both.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable, Iterator
+
+import cv2
+import numpy as np
+
+from . import io as hio
+from .errors import HdrsffError
+
+__all__ = ["StreamingDepth", "reconstruct_stream", "follow", "stack_slices"]
+
+
+class StreamingDepth:
+    """Running state of the per-pixel focus maximum over slices that arrive one at a time.
+
+    Kept per pixel: the largest focus value ``F_k`` so far, its slice ``k``, the values at
+    ``k - 1`` and ``k + 1`` (the latter filled when slice ``k + 1`` arrives), the sum of all
+    values (for the mean), and the previous slice's map -- six float maps, whatever the number of
+    slices.  :meth:`result` interpolates the peak by the three-point Gaussian fit (Pertuz's
+    ``gauss3P``, the parabola through ``ln F`` at ``k - 1, k, k + 1``, non-uniform z allowed) and
+    returns the sub-slice index and the reliability ``20 log10(F_k / mean F)`` (dB).
+
+    Equal, for the depth, to :func:`hdrsff.focus.depth.interpolate_peak` with ``support=1`` on
+    the whole volume away from the stack ends (``tests/test_stream.py``); a peak at the first or
+    last slice stays at that slice.
+    """
+
+    def __init__(self):
+        self.n = 0
+        self.best = self.index = self.before = self.after = self.total = self.last = None
+        self.z: list[float] = []
+
+    def push(self, focus_map, z_um: float | None = None) -> np.ndarray:
+        """Add slice ``n``'s focus map (H, W); returns the mask of pixels whose maximum moved to it."""
+        f = np.ascontiguousarray(focus_map, np.float32)
+        k = self.n
+        self.z.append(float(k if z_um is None else z_um))
+        if k == 0:
+            self.best = f.copy()
+            self.index = np.zeros(f.shape, np.int32)
+            self.before = np.full(f.shape, np.nan, np.float32)
+            self.after = np.full(f.shape, np.nan, np.float32)
+            self.total = f.astype(np.float64)
+            self.last = f.copy()
+            self.n = 1
+            return np.ones(f.shape, bool)
+        if f.shape != self.best.shape:
+            raise ValueError(f"focus map of shape {f.shape}, expected {self.best.shape}")
+        np.copyto(self.after, f, where=self.index == k - 1)  # the right neighbour of a peak at k - 1
+        new = f > self.best
+        np.copyto(self.before, self.last, where=new)
+        np.copyto(self.best, f, where=new)
+        self.index[new] = k
+        self.after[new] = np.nan
+        self.total += f
+        self.last = f
+        self.n += 1
+        return new
+
+    def result(self):
+        """``(subslice, reliability_db, index)`` after the last slice (float32, float32, int32)."""
+        if self.n == 0:
+            raise ValueError("no slice pushed")
+        p = self.n
+        z = np.asarray(self.z, np.float64)
+        idx = self.index
+        sub = idx.astype(np.float32)
+        if p >= 3:
+            inner = (idx > 0) & (idx < p - 1) & (self.before > 0) & (self.after > 0) & (self.best > 0)
+            i = np.clip(idx, 1, p - 2)
+            pos = np.abs(z - z[0]).astype(np.float32)  # increasing for a monotone stack either way
+            xm, x0, xp = pos[i - 1], pos[i], pos[i + 1]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                lm = np.log(np.where(inner, self.before, 1)).astype(np.float32)
+                l0 = np.log(np.where(inner, self.best, 1)).astype(np.float32)
+                lp = np.log(np.where(inner, self.after, 1)).astype(np.float32)
+                h1, h3 = x0 - xm, xp - x0
+                d1, d3 = (lm - l0) / h1, (lp - l0) / h3
+                c = (d1 + d3) / (h1 + h3)
+                b = d3 - c * h3
+                mu = x0 - b / (2 * c)
+            ok = inner & (c < 0) & np.isfinite(mu)
+            mu = np.clip(np.where(ok, mu, x0), pos[0], pos[-1])
+            # position -> fractional index (piecewise linear in z)
+            sub = np.interp(mu.ravel(), pos, np.arange(p, dtype=np.float64)).reshape(mu.shape).astype(np.float32)
+            sub = np.where(ok, sub, idx.astype(np.float32)).astype(np.float32)
+        mean = (self.total / p).astype(np.float32)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r = 20.0 * np.log10(self.best / mean)
+        r = np.where(np.isfinite(r) & (mean > 0), np.maximum(r, 0), 0).astype(np.float32)
+        return sub, r, idx.copy()
+
+
+@dataclass
+class _Arrived:
+    z_um: float
+    frames: list  # arrays, shortest exposure first
+    exposures_s: list
+    sources: list  # hio.Frame per image
+
+
+def stack_slices(stack: "hio.Stack") -> Iterator[_Arrived]:
+    """The slices of a complete stack, decoded a few ahead in worker threads, as the stream input."""
+    for k, arrays in stack.iter_slices():
+        sl = stack.slices[k]
+        yield _Arrived(sl.z_um, arrays, [f.exposure_s for f in sl.frames], list(sl.frames))
+
+
+def follow(source, *, z_step: float | None = None, bracket: int = 1, pattern: str | None = None,
+           slices: int | None = None, timeout_s: float = 10.0, poll_s: float = 0.05) -> Iterator[_Arrived]:
+    """Watch an acquisition that is still being written and yield each slice once it is complete.
+
+    ``source`` is a CSV manifest (formats.md) that grows by rows, or a folder of images (natural
+    name order, ``bracket`` consecutive images per z, exposures from EXIF, ``z_step`` apart).  A
+    slice is complete when its frames exist, their size has not changed over one poll, and (for a
+    manifest) a row of a later z has appeared -- or, for the last slice, when ``slices`` slices
+    have arrived or nothing new has appeared for ``timeout_s`` seconds.  Raises
+    :class:`hdrsff.errors.HdrsffError` (one line) for a malformed row or an unreadable image.
+    """
+    src = Path(source)
+    seen = 0  # slices yielded
+    idle_since = time.monotonic()
+    sizes: dict[Path, int] = {}
+
+    def stable(paths) -> bool:
+        ok = True
+        for p in paths:
+            try:
+                s = p.stat().st_size
+            except OSError:
+                return False
+            if s == 0 or sizes.get(p) != s:
+                ok = False
+            sizes[p] = s
+        return ok
+
+    while True:
+        groups = _follow_groups(src, z_step=z_step, bracket=bracket, pattern=pattern)
+        done_all = slices is not None and seen >= slices
+        if done_all:
+            return
+        progressed = False
+        while seen < len(groups):
+            z, frames, last_known = groups[seen]
+            final = not last_known or (slices is not None and seen == slices - 1 and len(frames) >= bracket)
+            idle = time.monotonic() - idle_since > timeout_s
+            if not (final or idle) or not stable([f.source for f in frames]):
+                break
+            arrays = [hio.read_image(f.source) for f in frames]
+            order = np.argsort([f.exposure_s if f.exposure_s is not None else 0 for f in frames], kind="stable")
+            frames = [frames[i] for i in order]
+            arrays = [arrays[i] for i in order]
+            yield _Arrived(z, arrays, [f.exposure_s for f in frames], frames)
+            seen += 1
+            progressed = True
+            idle_since = time.monotonic()
+            if slices is not None and seen >= slices:
+                return
+        if not progressed and time.monotonic() - idle_since > timeout_s:
+            if seen == 0:
+                raise HdrsffError(f"{src}: no complete slice appeared within {timeout_s:g} s (--follow)")
+            return
+        time.sleep(poll_s)
+
+
+def _follow_groups(src: Path, *, z_step, bracket, pattern):
+    """``[(z, [Frame], more_may_come)]`` of what the source holds now, in acquisition order."""
+    if src.suffix.lower() == ".csv":
+        if not src.is_file():
+            return []
+        text = src.read_text(encoding="utf-8", errors="replace")
+        lines = text.splitlines()
+        if not text.endswith("\n") and lines:
+            lines = lines[:-1]  # a row still being written
+        if len(lines) < 2:
+            return []
+        import csv
+        import io as _io
+
+        rows = list(csv.reader(_io.StringIO("\n".join(lines))))
+        head = [h.strip().lower() for h in rows[0]]
+        for col in ("file", "z_um"):
+            if col not in head:
+                raise HdrsffError(f"{src}: manifest header must have a '{col}' column (formats.md)")
+        fi, zi = head.index("file"), head.index("z_um")
+        ei = head.index("exposure_s") if "exposure_s" in head else None
+        groups: list = []
+        for n, row in enumerate(rows[1:], start=2):
+            if not row or all(not c.strip() for c in row):
+                continue
+            try:
+                z = float(row[zi])
+                e = float(row[ei]) if ei is not None and row[ei].strip() else None
+            except (ValueError, IndexError):
+                raise HdrsffError(f"{src}, row {n}: z_um / exposure_s is not a number") from None
+            fr = hio.Frame(src.parent / row[fi].strip(), None, n, z, e)
+            if groups and groups[-1][0] == z:
+                groups[-1][1].append(fr)
+            else:
+                groups.append((z, [fr]))
+        return [(z, fr, i == len(groups) - 1) for i, (z, fr) in enumerate(groups)]
+    if not src.is_dir():
+        raise HdrsffError(f"{src}: --follow needs a manifest (.csv) or a folder")
+    if z_step is None:
+        raise HdrsffError(f"{src}: a folder needs --z-step (micrometres between slices)")
+    import fnmatch
+
+    names = sorted((p for p in src.iterdir() if p.is_file() and not p.name.startswith(".")
+                    and p.suffix.lower() in hio.IMAGE_SUFFIXES and (pattern is None or fnmatch.fnmatch(p.name, pattern))),
+                   key=lambda p: hio._natural_key(p.name))
+    groups = []
+    for i in range(0, len(names), bracket):
+        chunk = names[i:i + bracket]
+        z = (i // bracket) * float(z_step)
+        frames = []
+        for p in chunk:
+            e = None
+            if bracket > 1:
+                try:
+                    e = hio._image_header(p, want_exposure=True).exposure_s
+                except Exception:  # noqa: BLE001 - a file still being written; retried at the next poll
+                    e = None
+            frames.append(hio.Frame(p, None, None, z, e))
+        complete = len(chunk) == bracket
+        groups.append((z, frames, not complete or i + bracket >= len(names)))
+    return [g for g in groups if len(g[1]) == bracket or g[2]]
+
+
+def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9, response=None,
+                       align: bool = True, align_model: str = "similarity", progress=None, source=None):
+    """Depth, reliability and the all-in-focus image from slices that arrive one at a time.
+
+    Parameters
+    ----------
+    slices : iterable of ``_Arrived`` (:func:`follow`, :func:`stack_slices`)
+        In increasing or decreasing z; each with its frames (one, or an exposure bracket).
+    focus, window :
+        Focus operator (a per-pixel measure of :data:`hdrsff.focus.depth.POINT_OPERATORS`, or any
+        operator, which is then evaluated with its own 3 x 3 support) and aggregation window.
+    response : hdrsff.response.Response, optional
+        Camera response for 8-bit brackets; default calibrated on the first slice's bracket.
+    align : bool
+        Register every slice to the previous one (``align_model``) and compose.
+    progress : callable(stage, done, total), optional
+    source : path, optional
+        What the slices came from (for ``summary.json``).
+
+    Returns
+    -------
+    hdrsff.pipeline.Reconstruction (``result`` holds the streaming estimates; ``alignment``
+    the composed maps onto the reference grid).
+    """
+    from .align import Alignment, PairRegistrar, coverage_mask, unwarp_slice, warp_slice
+    from .focus import focus_volume, get_operator
+    from .focus.depth import (EDGE_SIGMA_RANGE, POINT_OPERATORS, DepthResult, aggregate_slice,
+                              fill_unreliable, index_to_z)
+    from .merge import merge_bracket
+    from .pipeline import Reconstruction, _Timer
+    from .response import calibrate
+    from .tonemap.local import StreamingLocal
+
+    try:
+        op = get_operator(focus)
+    except KeyError as e:
+        raise HdrsffError(str(e.args[0])) from None
+    if op.kind == "stack":
+        raise HdrsffError(f"--follow: {op.name} is a stack operator (it needs the neighbouring slices); pick another")
+    if window < 1 or window % 2 == 0:
+        raise HdrsffError(f"--window must be a positive odd number of pixels, got {window}")
+    progress = progress or (lambda *a: None)
+    timer = _Timer()
+    pw = 1 if op.name in POINT_OPERATORS else 3
+    inv = -0.5 / EDGE_SIGMA_RANGE ** 2
+    r = window // 2
+
+    state = StreamingDepth()
+    tm = None
+    arrived: list = []
+    maps: list[np.ndarray] = []  # slice-0 grid -> slice k
+    pairs: list[dict] = []
+    registrar = PairRegistrar(model=align_model)
+    disp_best = disp_before = disp_after = disp_last = None
+    shape = channels = dtype = None
+
+    def measure(k: int, display: np.ndarray, focus_img: np.ndarray):
+        """Focus map of slice k (own grid) -> slice-0 grid -> running state; display likewise."""
+        nonlocal disp_best, disp_before, disp_after, disp_last
+        with timer("focus"):
+            f = focus_volume(focus_img[None], op.name, pw)[0]
+            f = aggregate_slice(f, focus_img, r, inv) if r > 0 else f
+        with timer("align"):
+            if align and k > 0:
+                f = warp_slice(f, maps[k], shape, interpolation=cv2.INTER_LINEAR, clip=False)
+                display = warp_slice(display, maps[k], shape, interpolation=cv2.INTER_CUBIC)
+        with timer("depth"):
+            was_prev = state.index == k - 1 if k > 0 else None
+            new = state.push(f, arrived[k].z_um)
+            d3 = display if display.ndim == 3 else display[..., None]
+            if k == 0:
+                disp_best = d3.copy()
+                disp_before = d3.copy()
+                disp_after = d3.copy()
+            else:
+                np.copyto(disp_after, d3, where=was_prev[..., None])
+                np.copyto(disp_before, disp_last, where=new[..., None])
+                np.copyto(disp_best, d3, where=new[..., None])
+                np.copyto(disp_after, d3, where=new[..., None])
+            disp_last = d3
+
+    # two threads: decode (the source's own workers) -> [merge, register] -> [tone map, focus, depth]
+    import queue
+    import threading
+
+    q: queue.Queue = queue.Queue(maxsize=2)
+    end = object()
+    geom: dict = {}
+    resp_box = [response]
+
+    def produce():
+        try:
+            prev_map = np.eye(2, 3)
+            for k, sl in enumerate(slices):
+                frames = sl.frames
+                if k == 0:
+                    first = np.asarray(frames[0])
+                    geom.update(shape=first.shape[:2], dtype=first.dtype,
+                                channels=1 if first.ndim == 2 else first.shape[2],
+                                linear16=np.dtype(first.dtype).itemsize > 1)
+                for a in frames:
+                    a = np.asarray(a)
+                    if a.shape[:2] != tuple(geom["shape"]) or a.dtype != geom["dtype"] or \
+                            (1 if a.ndim == 2 else a.shape[2]) != geom["channels"]:
+                        raise HdrsffError(f"{sl.sources[0].source}: frame size/type differs from the first slice's")
+                with timer("merge"):
+                    if len(frames) > 1:
+                        if any(e is None for e in sl.exposures_s):
+                            raise HdrsffError(f"{sl.sources[0].source}: no exposure time for an image of the "
+                                              f"bracket at z={sl.z_um:g} um")
+                        br = np.stack(frames)
+                        if resp_box[0] is None and not geom["linear16"]:
+                            try:
+                                resp_box[0] = calibrate([br], [sl.exposures_s])
+                            except ValueError as e:
+                                raise HdrsffError(f"{sl.sources[0].source}: camera response calibration "
+                                                  f"failed: {e}") from None
+                        rad = merge_bracket(br, sl.exposures_s, None if geom["linear16"] else resp_box[0]).radiance
+                    else:
+                        rad = hio.to_float(frames[0])
+                with timer("register"):
+                    m, info = registrar.push(rad) if align else (None, None)
+                    if m is not None:
+                        prev_map = (np.vstack([m, [0, 0, 1]]) @ np.vstack([prev_map, [0, 0, 1]]))[:2]
+                        info = {"slice": k, "neighbour": k - 1,
+                                **{a: b for a, b in info.items() if a in ("method", "cc", "note")}}
+                q.put((sl, rad, prev_map.copy(), info))
+            q.put(end)
+        except BaseException as e:  # noqa: BLE001 - handed to the consumer, which raises it
+            q.put(e)
+
+    worker = threading.Thread(target=produce, name="hdrsff-stream", daemon=True)
+    worker.start()
+    n = 0
+    while True:
+        item = q.get()
+        if item is end:
+            break
+        if isinstance(item, BaseException):
+            raise item
+        sl, rad, m_k, info = item
+        if n == 0:
+            shape, dtype, channels = geom["shape"], geom["dtype"], geom["channels"]
+        arrived.append(sl)
+        maps.append(m_k)
+        if info is not None:
+            pairs.append(info)
+        with timer("tonemap"):
+            if tm is None:
+                tm = StreamingLocal([rad], focus=True)
+            out = tm.push(rad)
+        for j, v, g in out:
+            measure(j, v, g)
+        n += 1
+        progress("streaming", n, n)
+    worker.join()
+    response = resp_box[0]
+    if n == 0:
+        raise HdrsffError(f"{source}: no slice arrived")
+    with timer("tonemap"):
+        rest = tm.finish()
+    for j, v, g in rest:
+        measure(j, v, g)
+
+    P = n
+    ref = P // 2
+    z = np.array([a.z_um for a in arrived], np.float64)
+    order_ok = np.all(np.diff(z) > 0) or np.all(np.diff(z) < 0)
+    if P > 1 and not order_ok:
+        raise HdrsffError(f"{source}: --follow needs the slices in increasing (or decreasing) z")
+    with timer("depth"):
+        sub, rel, idx = state.result()
+        # all-in-focus: the display at the peak, blended with its neighbour towards the sub-slice peak
+        t = (sub - idx.astype(np.float32))[..., None]
+        aif = np.where(t >= 0, disp_best * (1 - t) + disp_after * t, disp_best * (1 + t) - disp_before * t)
+        aif = np.clip(aif, 0, 1).astype(np.float32)
+        reliable = rel >= np.float32(_PEAK_RATIO_DB)
+        zz = z if z[-1] > z[0] or P == 1 else z  # index_to_z interpolates along the arrival order
+        depth0 = index_to_z(sub, zz)
+        guide = disp_best.mean(axis=-1)
+        depth0 = fill_unreliable(depth0, reliable, guide)
+    # onto the reference slice's grid: slice-0 grid -> ref grid is maps[ref]^-1
+    mats = np.stack(maps)
+    to_ref = np.linalg.inv(np.vstack([mats[ref], [0, 0, 1]]))
+    ref_maps = np.stack([(np.vstack([m, [0, 0, 1]]) @ to_ref)[:2] for m in mats])  # ref grid -> slice k
+    with timer("align"):
+        def onto_ref(img, interp):
+            return unwarp_slice(img, mats[ref], shape, interpolation=interp) if align and ref > 0 else img
+
+        depth = onto_ref(depth0, cv2.INTER_LINEAR)
+        rel = onto_ref(rel, cv2.INTER_LINEAR)
+        aif = np.clip(onto_ref(aif, cv2.INTER_CUBIC), 0, 1)
+        if aif.ndim == 2:
+            aif = aif[..., None]
+        reliable = onto_ref(reliable.astype(np.float32), cv2.INTER_LINEAR) > 0.5
+        sub_r = onto_ref(sub, cv2.INTER_LINEAR)
+        idx_r = np.rint(onto_ref(idx.astype(np.float32), cv2.INTER_NEAREST)).astype(np.int32)
+    if channels == 1:
+        aif = aif[..., 0]
+    cov = coverage_mask(ref_maps, shape) if align else np.ones(shape, bool)
+    reliable &= cov
+    result = DepthResult(depth=depth.astype(np.float32), index=idx_r, subslice=sub_r.astype(np.float32),
+                         reliability=rel.astype(np.float32), reliable=reliable,
+                         peak=onto_ref(state.best, cv2.INTER_LINEAR), sigma=np.ones(shape, np.float32),
+                         z=z.astype(np.float32), threshold_db=_PEAK_RATIO_DB)
+    st = hio.Stack(Path(source) if source is not None else Path("."),
+                   [hio.Slice(a.z_um, list(a.sources)) for a in arrived], int(shape[0]), int(shape[1]),
+                   int(channels), np.dtype(dtype), kind="follow", z_from="stream")
+    alignment = None
+    if align and P > 1:
+        scale = np.array([float(np.sqrt(abs(np.linalg.det(m[:, :2])))) for m in ref_maps])
+        c = np.array([(shape[1] - 1) / 2.0, (shape[0] - 1) / 2.0, 1.0])
+        shift = np.array([m @ c - c[:2] for m in ref_maps])
+        alignment = Alignment(ref_maps, ref, cov, scale, shift, np.ones(P), align_model, pairs, [], 1.0)
+    params = {
+        "mode": "stream", "focus": op.name, "window": int(window), "method": "pixel (streaming, 3-point)",
+        "aggregation": "edge", "interpolation": "gauss3P", "reliability": "peak-to-mean (dB)",
+        "threshold_db": _PEAK_RATIO_DB, "segment": False, "align": alignment is not None,
+        "align_model": align_model if alignment is not None else None, "hdr": any(len(a.frames) > 1 for a in arrived),
+        "tonemap": "local (streaming)", "reference_slice": int(ref),
+    }
+    return Reconstruction(depth=result.depth, reliability=result.reliability, mask=np.ones(shape, bool),
+                          all_in_focus=aif.astype(np.float32), result=result, stack=st, params=params,
+                          timings=timer.t, hdr=None, alignment=alignment)
+
+
+_PEAK_RATIO_DB = 3.0
+"""Pixels whose focus peak is less than this far (dB) above the curve's mean are refilled from
+reliable neighbours (a flat curve: no texture, or saturated in every exposure)."""

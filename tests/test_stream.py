@@ -1,0 +1,144 @@
+"""Streaming reconstruction (issue 7): running depth state, the stream pipeline, --follow."""
+from __future__ import annotations
+
+import shutil
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import hdrsff
+from hdrsff import io as hio
+from hdrsff.focus.depth import interpolate_peak
+from hdrsff.stream import StreamingDepth, follow, reconstruct_stream, stack_slices
+
+
+def _gauss_volume(p=11, shape=(40, 50), seed=0, z=None):
+    rng = np.random.default_rng(seed)
+    mu = rng.uniform(1.2, p - 2.2, shape)
+    sig = rng.uniform(0.8, 2.5, shape)
+    amp = rng.uniform(0.5, 3.0, shape)
+    k = np.arange(p, dtype=np.float64)[:, None, None]
+    vol = amp * np.exp(-0.5 * ((k - mu) / sig) ** 2) + 1e-3
+    return vol.astype(np.float32), mu
+
+
+def test_running_state_equals_the_three_point_fit_on_the_whole_volume():
+    vol, mu = _gauss_volume()
+    sd = StreamingDepth()
+    for f in vol:
+        sd.push(f)
+    sub, rel, idx = sd.result()
+    np.testing.assert_array_equal(idx, vol.argmax(0))
+    want = interpolate_peak(vol, vol.argmax(0), "gauss", support=1)[0]
+    inner = (idx > 0) & (idx < len(vol) - 1)
+    np.testing.assert_allclose(sub[inner], want[inner], atol=2e-4)
+    # a sampled Gaussian: the three-point Gaussian fit is exact
+    np.testing.assert_allclose(sub[inner], mu[inner], atol=0.02)
+    assert (rel[inner] > 3).all()
+
+
+def test_running_state_with_uneven_z_and_decreasing_order():
+    vol, mu = _gauss_volume(p=9, seed=2)
+    z = np.cumsum(np.r_[0.0, np.linspace(1.0, 2.0, 8)])  # uneven spacing, micrometres
+    fwd, back = StreamingDepth(), StreamingDepth()
+    for f, zz in zip(vol, z):
+        fwd.push(f, zz)
+    for f, zz in zip(vol[::-1], z[::-1]):
+        back.push(f, zz)
+    s1, _, i1 = fwd.result()
+    s2, _, i2 = back.result()
+    inner = (i1 > 0) & (i1 < 8)
+    # the same peak position, counted from either end
+    np.testing.assert_allclose(s1[inner], 8 - s2[inner], atol=1e-3)
+
+
+def test_state_does_not_grow_with_the_number_of_slices():
+    sd = StreamingDepth()
+    sizes = []
+    for k in range(30):
+        sd.push(np.random.default_rng(k).random((16, 16), np.float32))
+        sizes.append(sum(a.nbytes for a in (sd.best, sd.index, sd.before, sd.after, sd.total, sd.last)))
+    assert len(set(sizes)) == 1
+
+
+@pytest.fixture(scope="module")
+def acquisition(tmp_path_factory):
+    from hdrsff.simulate.acquire import simulate, write_acquisition
+
+    root = tmp_path_factory.mktemp("stream")
+    acq = simulate("screw", height=192, width=256, seed=1)
+    write_acquisition(acq, root / "acq")
+    return acq, root / "acq"
+
+
+def test_stream_is_as_accurate_as_the_batch_pipeline(acquisition):
+    acq, folder = acquisition
+    man = folder / "manifest.csv"
+    h = np.asarray(acq.specimen.height_um, np.float64)
+    dz = float(np.mean(np.diff(acq.z_um)))
+    s = reconstruct_stream(stack_slices(hio.load_stack(man)), source=man)
+    b = hdrsff.reconstruct(man)
+    rs = np.sqrt(np.mean((s.depth - h) ** 2)) / dz
+    rb = np.sqrt(np.mean((b.depth - h) ** 2)) / dz
+    assert s.depth.shape == h.shape and np.isfinite(s.depth).all()
+    assert rs < 0.6 and rs <= 1.3 * rb, (rs, rb)
+    assert s.all_in_focus.shape == h.shape and 0 <= s.all_in_focus.min() and s.all_in_focus.max() <= 1
+
+
+def test_follow_a_manifest_that_is_still_being_written(acquisition, tmp_path):
+    """Rows and images appear one slice at a time; the result equals the complete stack's."""
+    acq, folder = acquisition
+    man = folder / "manifest.csv"
+    rows = man.read_text().splitlines(keepends=True)
+    live = tmp_path / "live"
+    (live / "frames").mkdir(parents=True)
+    out = live / "manifest.csv"
+    out.write_text(rows[0])
+    by_z: dict = {}
+    for r in rows[1:]:
+        by_z.setdefault(r.split(",")[1], []).append(r)
+
+    def writer():
+        for z, rs in by_z.items():
+            for r in rs:
+                name = r.split(",")[0]
+                shutil.copy(folder / name, live / name)
+            with open(out, "a") as fh:
+                fh.writelines(rs)
+            time.sleep(0.05)
+
+    t = threading.Thread(target=writer)
+    t.start()
+    got = reconstruct_stream(follow(out, slices=len(by_z), timeout_s=5.0, poll_s=0.01), source=out)
+    t.join()
+    ref = reconstruct_stream(stack_slices(hio.load_stack(man)), source=man)
+    assert got.stack.n_slices == len(by_z)
+    np.testing.assert_allclose(got.depth, ref.depth, atol=1e-4)
+
+
+def test_follow_gives_up_with_one_clear_error(tmp_path):
+    from hdrsff.errors import HdrsffError
+
+    man = tmp_path / "manifest.csv"
+    man.write_text("file,z_um,exposure_s\n")
+    with pytest.raises(HdrsffError, match="no complete slice appeared"):
+        list(follow(man, timeout_s=0.2, poll_s=0.02))
+
+
+def test_cli_stream_writes_the_outputs(acquisition, tmp_path):
+    from typer.testing import CliRunner
+
+    from hdrsff.cli import app
+
+    _, folder = acquisition
+    res = CliRunner().invoke(app, ["reconstruct", str(folder / "manifest.csv"), "--out", str(tmp_path / "o"),
+                                   "--stream", "-q", "--no-report"])
+    assert res.exit_code == 0, res.output
+    for f in ("depth.tiff", "reliability.tiff", "mask.png", "all_in_focus.png", "surface.ply", "summary.json"):
+        assert (tmp_path / "o" / f).is_file()
+    import json
+
+    assert json.loads((tmp_path / "o" / "summary.json").read_text())["parameters"]["mode"] == "stream"
