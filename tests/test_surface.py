@@ -228,3 +228,22 @@ def test_height_tiff_values_and_pixel_size(tmp_path):
         assert float(ij["max"]) == pytest.approx(float(finite.max()))
         # ImageJ's rule: pixel width = 1 / XResolution (cm) times 1e4 for "unit=um"
         assert (xres[1] / xres[0]) * 1e4 == pytest.approx(px, rel=1e-6)
+
+
+def test_numpy_ply_writer_matches_trimesh(tmp_path):
+    """write_ply (the pipeline's default path, no trimesh import) reads back as the same mesh."""
+    from hdrsff.surface import mesh_arrays, write_ply
+
+    rng = np.random.default_rng(5)
+    depth = rng.normal(50, 10, (14, 19)).astype(np.float32)
+    mask = rng.random((14, 19)) > 0.25
+    rgb = rng.random((14, 19, 3)).astype(np.float32)
+    arr = mesh_arrays(depth, pixel_size_um=1.5, colour=rgb, mask=mask)
+    ref = depth_to_mesh(depth, pixel_size_um=1.5, colour=rgb, mask=mask)
+    out = write_ply(tmp_path / "a.ply", arr)
+    back = trimesh.load(out, process=False)
+    np.testing.assert_allclose(back.vertices, ref.vertices, rtol=1e-6, atol=1e-5)
+    np.testing.assert_array_equal(back.faces, ref.faces)
+    np.testing.assert_array_equal(back.visual.vertex_colors, ref.visual.vertex_colors)
+    grey = write_ply(tmp_path / "b.ply", mesh_arrays(depth, mask=mask))
+    assert len(trimesh.load(grey, process=False).faces) == len(ref.faces)

@@ -612,12 +612,16 @@ def write_outputs(rec: Reconstruction, out_dir, *, save_radiance: bool = False,
         paths.update(_write_hdr_extras(rec, out, save_radiance, save_tonemapped))
         rec.params["pixel_size_um"] = float(pixel_size_um)
         if mesh:
-            from .surface import depth_to_mesh, write_mesh
+            from .surface import mesh_arrays, write_mesh, write_ply
 
             t1 = time.perf_counter()
-            m = depth_to_mesh(rec.depth, pixel_size_um=pixel_size_um, colour=rec.all_in_focus, mask=rec.mask,
-                              decimate=max_faces)
-            paths["surface"] = write_mesh(m, out / f"surface.{mesh_format}", format=mesh_format)
+            m = mesh_arrays(rec.depth, pixel_size_um=pixel_size_um, colour=rec.all_in_focus, mask=rec.mask,
+                            decimate=max_faces)
+            target = out / f"surface.{mesh_format}"
+            if mesh_format == "ply":  # NumPy writer: no trimesh import on the default path
+                paths["surface"] = write_ply(target, m)
+            else:
+                paths["surface"] = write_mesh(m.to_trimesh(), target, format=mesh_format)
             rec.timings["mesh"] = time.perf_counter() - t1
         if x3p:
             from .surface import write_x3p

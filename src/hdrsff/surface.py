@@ -27,6 +27,7 @@ need only numpy, tifffile and the standard library.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -35,8 +36,8 @@ from .errors import HdrsffError
 from .io import atomic_path, to_float, write_tiff
 from .x3p import read_x3p, write_x3p
 
-__all__ = ["depth_to_mesh", "write_mesh", "write_x3p", "read_x3p", "write_height_tiff", "MESH_FORMATS",
-           "mesh_stride"]
+__all__ = ["depth_to_mesh", "mesh_arrays", "MeshArrays", "write_mesh", "write_ply", "write_x3p", "read_x3p",
+           "write_height_tiff", "MESH_FORMATS", "mesh_stride"]
 
 #: Mesh file formats written by :func:`write_mesh` (the first is the default).
 MESH_FORMATS = ("ply", "stl", "obj")
@@ -176,7 +177,36 @@ def depth_to_mesh(depth_um, *, pixel_size_um: float = 1.0, colour=None, mask=Non
         grid and are never merged or reordered.  ``mesh.units`` is ``"microns"``;
         ``mesh.metadata["stride"]`` is the stride used.
     """
-    trimesh = _trimesh()
+    arrays = mesh_arrays(depth_um, pixel_size_um=pixel_size_um, colour=colour, mask=mask, step=step,
+                         decimate=decimate, flip_y=flip_y)
+    return arrays.to_trimesh()
+
+
+@dataclass
+class MeshArrays:
+    """A mesh as plain arrays (what :func:`depth_to_mesh` builds its ``trimesh.Trimesh`` from):
+    ``vertices`` (N, 3) float64 micrometres, ``faces`` (M, 3) int64, ``colours`` (N, 4) uint8 RGBA
+    or None, the ``stride`` used and the pixel size."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    colours: np.ndarray | None
+    stride: int
+    pixel_size_um: float
+
+    def to_trimesh(self):
+        trimesh = _trimesh()
+        kwargs = {} if self.colours is None else {"vertex_colors": self.colours}
+        mesh = trimesh.Trimesh(vertices=self.vertices, faces=self.faces, process=False, validate=False, **kwargs)
+        mesh.units = "microns"
+        mesh.metadata["stride"] = int(self.stride)
+        mesh.metadata["pixel_size_um"] = self.pixel_size_um
+        return mesh
+
+
+def mesh_arrays(depth_um, *, pixel_size_um: float = 1.0, colour=None, mask=None, step: int = 1,
+                decimate: int | None = None, flip_y: bool = True) -> MeshArrays:
+    """The arrays of :func:`depth_to_mesh` (same parameters), without building a trimesh object."""
     depth = np.asarray(depth_um)
     if depth.ndim != 2 or depth.shape[0] < 2 or depth.shape[1] < 2:
         raise ValueError(f"depth_to_mesh expects an (H, W) depth map with H, W >= 2, got shape {depth.shape}")
@@ -217,15 +247,45 @@ def depth_to_mesh(depth_um, *, pixel_size_um: float = 1.0, colour=None, mask=Non
     y_rows = (H - 1 - rows[vr]) if flip_y else rows[vr]
     vertices = np.stack([cols[vc] * px, y_rows * px, z[vr, vc]], axis=1).astype(np.float64)
 
-    kwargs = {}
+    rgba = None
     if colour is not None:
-        rgba = _vertex_colours(colour, (H, W))
-        kwargs["vertex_colors"] = rgba[rows[vr], cols[vc]]
-    mesh = trimesh.Trimesh(vertices=vertices, faces=faces, process=False, validate=False, **kwargs)
-    mesh.units = "microns"
-    mesh.metadata["stride"] = int(stride)
-    mesh.metadata["pixel_size_um"] = px
-    return mesh
+        rgba = _vertex_colours(colour, (H, W))[rows[vr], cols[vc]]
+    return MeshArrays(vertices, faces, rgba, int(stride), px)
+
+
+def write_ply(path, mesh: "MeshArrays") -> Path:
+    """Binary little-endian PLY of a :class:`MeshArrays`, written atomically with NumPy: float32
+    ``x y z``, uint8 ``red green blue alpha`` (when coloured), faces as ``uchar`` count + 3
+    ``int`` indices -- the layout of trimesh's PLY writer, which reads it back identically,
+    without importing trimesh (0.5 s) or building its object."""
+    path = Path(path)
+    v = np.asarray(mesh.vertices)
+    f = np.asarray(mesh.faces)
+    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+    props = ["property float x", "property float y", "property float z"]
+    if mesh.colours is not None:
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1"), ("alpha", "u1")]
+        props += ["property uchar red", "property uchar green", "property uchar blue", "property uchar alpha"]
+    vert = np.empty(len(v), dtype=fields)
+    vert["x"], vert["y"], vert["z"] = v[:, 0], v[:, 1], v[:, 2]
+    if mesh.colours is not None:
+        c = np.asarray(mesh.colours, np.uint8)
+        vert["red"], vert["green"], vert["blue"], vert["alpha"] = c[:, 0], c[:, 1], c[:, 2], c[:, 3]
+    face = np.empty(len(f), dtype=[("n", "u1"), ("v", "<i4", (3,))])
+    face["n"] = 3
+    face["v"] = f
+    header = "\n".join(["ply", "format binary_little_endian 1.0", "comment hdrsff surface, micrometres",
+                        f"element vertex {len(v)}", *props, f"element face {len(f)}",
+                        "property list uchar int vertex_indices", "end_header"]) + "\n"
+    with atomic_path(path) as tmp:
+        try:
+            with open(tmp, "wb") as fh:
+                fh.write(header.encode("ascii"))
+                fh.write(vert.tobytes())
+                fh.write(face.tobytes())
+        except OSError as err:
+            raise HdrsffError(f"{path}: cannot write ({err.strerror or err})") from None
+    return path
 
 
 def write_mesh(mesh, path, format: str | None = None) -> Path:  # noqa: A002 - the pipeline's name
