@@ -246,7 +246,7 @@ def _png_uri(img: np.ndarray) -> str:
     a = np.ascontiguousarray(img)
     if a.ndim == 3:
         a = cv2.cvtColor(a, cv2.COLOR_RGB2BGR)
-    ok, buf = cv2.imencode(".png", a, [cv2.IMWRITE_PNG_COMPRESSION, 6])
+    ok, buf = cv2.imencode(".png", a, [cv2.IMWRITE_PNG_COMPRESSION, 1])  # fast: the page is large anyway
     if not ok:
         raise HdrsffError("report: cannot encode a picture as PNG")
     return "data:image/png;base64," + base64.b64encode(buf.tobytes()).decode("ascii")

@@ -816,14 +816,20 @@ def bimodal(volume, index=None, ratio: float = BIMODAL_RATIO, separation: int = 
     locmax[-1] = v[-1] >= v[-2]
     cand = locmax & (np.abs(k - idx[None]) >= int(separation)) & (v >= np.float32(ratio) * peak[None])
     cand &= (peak > 0)[None]  # a flat curve has no peak to compare with (R = 0 catches it)
-    if not cand.any():
-        return np.zeros(v.shape[1:], bool)
+    some = cand.any(axis=0)
+    out = np.zeros(v.shape[1:], bool)
+    if not some.any():
+        return out
+    # only the pixels with a candidate: their curves as (P, N) columns
+    vc, ic, cc = v[:, some], idx[some][None], cand[:, some]
+    kc = k[:, :, 0]
     inf = np.float32(np.inf)
     # running minimum of F from the argmax outwards (up and down the stack)
-    up = np.minimum.accumulate(np.where(k >= idx[None], v, inf), axis=0)
-    down = np.minimum.accumulate(np.where(k <= idx[None], v, inf)[::-1], axis=0)[::-1]
-    dip = np.where(k >= idx[None], up, down)
-    return (cand & (dip <= np.float32(0.8) * v)).any(axis=0)
+    up = np.minimum.accumulate(np.where(kc >= ic, vc, inf), axis=0)
+    down = np.minimum.accumulate(np.where(kc <= ic, vc, inf)[::-1], axis=0)[::-1]
+    dip = np.where(kc >= ic, up, down)
+    out[some] = (cc & (dip <= np.float32(0.8) * vc)).any(axis=0)
+    return out
 
 
 FILL_SIGMA_RANGE = 0.3
