@@ -7,7 +7,7 @@ takes 3.5 s to record it) is simulated (the metal screw) and written as PNG file
 manifest. Both pipelines then run as whole processes, alternated ``--repeat`` times, on the
 same files:
 
-* ``hdrsff reconstruct MANIFEST --out DIR`` at defaults (every output written);
+* ``hdrsff reconstruct MANIFEST --out DIR`` at defaults (every output written), and with ``--stream``;
 * the OpenCV-only peer: decode, ``CalibrateDebevec`` on the middle slice's bracket,
   ``MergeDebevec`` per slice, log, modified Laplacian in a 9 x 9 box, argmax.
 
@@ -83,9 +83,10 @@ def bench(width, height, slices, repeat, tmp: Path, label: str):
     man = folder / "manifest.csv"
     truth = tifffile.imread(folder / "truth" / "height_um.tiff")
     ours = [sys.executable, "-m", "hdrsff", "reconstruct", str(man), "--out", str(tmp / f"{label}-ours"), "-q"]
+    ours_stream = ours[:-3] + ["--out", str(tmp / f"{label}-stream"), "--stream", "-q"]
     peer = [sys.executable, "-c", PEER.format(here=str(HERE), man=str(man), folder=str(folder),
                                                 out=str(tmp / f"{label}-peer.npy"))]
-    t_o, t_p, m_o, m_p = [], [], [], []
+    t_o, t_p, m_o, m_p, t_s, m_s = [], [], [], [], [], []
     for _ in range(repeat):
         s, m = timed(ours)
         t_o.append(s)
@@ -93,18 +94,27 @@ def bench(width, height, slices, repeat, tmp: Path, label: str):
         s, m = timed(peer)
         t_p.append(s)
         m_p.append(m)
+        s, m = timed(ours_stream)
+        t_s.append(s)
+        m_s.append(m)
     d_o = tifffile.imread(tmp / f"{label}-ours" / "depth.tiff")
     d_p = np.load(tmp / f"{label}-peer.npy")
     dz = float(np.mean(np.diff(acq.z_um)))
     rm = lambda d: float(np.sqrt(np.mean((d - truth) ** 2))) / dz  # noqa: E731
-    mo, mp = statistics.median(t_o), statistics.median(t_p)
+    d_s = tifffile.imread(tmp / f"{label}-stream" / "depth.tiff")
+    mo, mp, ms = statistics.median(t_o), statistics.median(t_p), statistics.median(t_s)
     print(f"hdrsff reconstruct : {mo:6.2f} s  {frames / mo:6.1f} frames/s  peak {max(m_o):6.0f} MB  "
           f"RMSE {rm(d_o):.3f} z-steps")
+    print(f"  ... --stream     : {ms:6.2f} s  {frames / ms:6.1f} frames/s  peak {max(m_s):6.0f} MB  "
+          f"RMSE {rm(d_s):.3f} z-steps")
     print(f"OpenCV-only peer   : {mp:6.2f} s  {frames / mp:6.1f} frames/s  peak {max(m_p):6.0f} MB  "
           f"RMSE {rm(d_p):.3f} z-steps")
-    print(f"ratio hdrsff/peer  : {mo / mp:6.2f}  (median of {repeat} alternated runs)")
+    print(f"ratio hdrsff/peer  : {mo / mp:6.2f}  (--stream {ms / mp:.2f}; median of {repeat} alternated runs)")
     s = json.loads((tmp / f"{label}-ours" / "summary.json").read_text())
     print("hdrsff stages (s)  :", ", ".join(f"{k} {v:.2f}" for k, v in s["timings_s"].items()))
+    s2 = json.loads((tmp / f"{label}-stream" / "summary.json").read_text())
+    print("--stream stages (s):", ", ".join(f"{k} {v:.2f}" for k, v in s2["timings_s"].items()),
+          "(two threads: stages overlap)")
     return mo, width * height * slices
 
 

@@ -142,3 +142,29 @@ def test_cli_stream_writes_the_outputs(acquisition, tmp_path):
     import json
 
     assert json.loads((tmp_path / "o" / "summary.json").read_text())["parameters"]["mode"] == "stream"
+
+
+def test_follow_a_folder_of_plain_frames(tmp_path):
+    """Plain SFF frames appearing in a folder (--follow DIR --z-step): the same depth as the complete folder."""
+    from hdrsff.simulate.acquire import simulate
+
+    acq = simulate("dome", height=96, width=128, seed=2, mode="auto")
+    live = tmp_path / "live"
+    live.mkdir()
+    dz = float(np.mean(np.diff(acq.z_um)))
+    import cv2
+
+    def writer():
+        for k, fr in enumerate(acq.frames):
+            cv2.imwrite(str(live / f"img_{k}.png"), fr[0])
+            time.sleep(0.03)
+
+    t = threading.Thread(target=writer)
+    t.start()
+    got = reconstruct_stream(follow(live, z_step=dz, slices=len(acq.frames), timeout_s=5.0, poll_s=0.01),
+                             source=live)
+    t.join()
+    ref = reconstruct_stream(stack_slices(hio.load_stack(live, z_step=dz)), source=live)
+    np.testing.assert_allclose(got.depth, ref.depth, rtol=0, atol=1e-3)  # 1 nm: z = k dz in float32
+    h = np.asarray(acq.specimen.height_um, np.float64) - acq.z_um[0]
+    assert np.sqrt(np.mean((got.depth - h) ** 2)) / dz < 1.5

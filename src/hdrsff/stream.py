@@ -373,14 +373,16 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
                                                   f"failed: {e}") from None
                         rad = merge_bracket(br, sl.exposures_s, None if geom["linear16"] else resp_box[0]).radiance
                     else:
-                        rad = hio.to_float(frames[0])
+                        rad = None  # one frame per slice (plain SFF): no merge, no tone mapping
+                        disp = hio.to_float(frames[0])
                 with timer("register"):
-                    m, info = registrar.push(rad) if align else (None, None)
+                    lin = rad if rad is not None else np.power(hio.to_gray(frames[0]), np.float32(2.2))
+                    m, info = registrar.push(lin) if align else (None, None)
                     if m is not None:
                         prev_map = (np.vstack([m, [0, 0, 1]]) @ np.vstack([prev_map, [0, 0, 1]]))[:2]
                         info = {"slice": k, "neighbour": k - 1,
                                 **{a: b for a, b in info.items() if a in ("method", "cc", "note")}}
-                q.put((sl, rad, prev_map.copy(), info))
+                q.put((sl, rad if rad is not None else (disp, hio.to_gray(frames[0])), prev_map.copy(), info))
             q.put(end)
         except BaseException as e:  # noqa: BLE001 - handed to the consumer, which raises it
             q.put(e)
@@ -401,22 +403,26 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
         maps.append(m_k)
         if info is not None:
             pairs.append(info)
-        with timer("tonemap"):
-            if tm is None:
-                tm = StreamingLocal([rad], focus=True)
-            out = tm.push(rad)
-        for j, v, g in out:
-            measure(j, v, g)
+        if isinstance(rad, tuple):  # plain frame: measured as it is
+            measure(n, *rad)
+        else:
+            with timer("tonemap"):
+                if tm is None:
+                    tm = StreamingLocal([rad], focus=True)
+                out = tm.push(rad)
+            for j, v, g in out:
+                measure(j, v, g)
         n += 1
         progress("streaming", n, n)
     worker.join()
     response = resp_box[0]
     if n == 0:
         raise HdrsffError(f"{source}: no slice arrived")
-    with timer("tonemap"):
-        rest = tm.finish()
-    for j, v, g in rest:
-        measure(j, v, g)
+    if tm is not None:
+        with timer("tonemap"):
+            rest = tm.finish()
+        for j, v, g in rest:
+            measure(j, v, g)
 
     P = n
     ref = P // 2
