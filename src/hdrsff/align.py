@@ -1325,10 +1325,12 @@ def coverage_mask(matrices, shape, source_shape=None) -> np.ndarray:
     tol = 1e-6
     out = np.ones((h, w), bool)
     for m in np.asarray(matrices, np.float64).reshape(-1, 2, 3):
-        u = m[0, 0] * x + m[0, 1] * y + m[0, 2]
-        out &= (u >= -tol) & (u <= sw - 1 + tol)
-        v = m[1, 0] * x + m[1, 1] * y + m[1, 2]
-        out &= (v >= -tol) & (v <= sh - 1 + tol)
+        if (h, w) == (sh, sw) and np.array_equal(m, np.eye(2, 3)):
+            continue  # the identity covers every pixel
+        for row, hi in ((m[0], sw - 1), (m[1], sh - 1)):
+            # u = a x + b y + c, separable: the row term (H, 1) plus the column term (1, W)
+            u = (row[0] * x).astype(np.float64) + (row[1] * y + row[2])
+            out &= (u >= -tol) & (u <= hi + tol)
     return out
 
 
