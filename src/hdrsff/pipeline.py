@@ -111,11 +111,11 @@ def hdr_stage(stack, *, response=None, tonemap: str = DEFAULT_TONEMAP, response_
             radiance[k] = m.radiance
             saturated[k] = m.saturated
 
-        from .focus.depth import _workers
-
         from concurrent.futures import ThreadPoolExecutor
 
-        with ThreadPoolExecutor(_workers()) as ex:  # NumPy / OpenCV release the GIL
+        from ._threads import workers
+
+        with ThreadPoolExecutor(workers()) as ex:  # NumPy / OpenCV release the GIL
             for _ in ex.map(merge_one, range(P)):
                 done[0] += 1
                 progress("merging", done[0], P)

@@ -31,6 +31,8 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
+from .._threads import parallel
+
 __all__ = [
     "DepthResult",
     "DEFAULT_THRESHOLD_DB",
@@ -1036,7 +1038,7 @@ def aggregate_focus(point_volume, images, window: int = 9, *, sigma_range: float
     def one(k):
         out[k] = aggregate_slice(f[k], g[k], r, inv)
 
-    _parallel(one, range(f.shape[0]))
+    parallel(one, range(f.shape[0]))
     return out
 
 
@@ -1087,31 +1089,6 @@ def _aggregate_strip(fp: np.ndarray, gp: np.ndarray, r: int, inv: float) -> np.n
             cv2.accumulateProduct(w_minus, fp[r - dy:r - dy + h, r - dx:r - dx + w], num)
             cv2.accumulate(w_minus, den)
     return cv2.divide(num, den)
-
-
-def _parallel(fn, items, workers: int | None = None) -> None:
-    """``fn(item)`` for every item on a small thread pool (OpenCV releases the GIL)."""
-    items = list(items)
-    n = min(len(items), workers or _workers())
-    if n <= 1:
-        for it in items:
-            fn(it)
-        return
-    from concurrent.futures import ThreadPoolExecutor
-
-    with ThreadPoolExecutor(n) as ex:
-        for _ in ex.map(fn, items):
-            pass
-
-
-def _workers() -> int:
-    import os
-
-    try:
-        n = len(os.sched_getaffinity(0))
-    except AttributeError:  # pragma: no cover - not Linux
-        n = os.cpu_count() or 1
-    return max(1, min(4, n))
 
 
 POINT_OPERATORS = frozenset({"SML", "LAPM", "LAPE", "LAPD", "TENG", "GRAE", "GRAS", "GRAT", "BREN"})

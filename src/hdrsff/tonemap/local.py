@@ -143,9 +143,20 @@ def base_layer(log_lum: np.ndarray, radius: int, eps_g: float = 0.16) -> np.ndar
     """Step 2: the self-guided filter of every slice of a (P, H, W) log-luminance stack, float32."""
     log_lum = np.asarray(log_lum, dtype=np.float32)
     out = np.empty_like(log_lum)
-    for k in range(log_lum.shape[0]):
+
+    def one(k):
         out[k] = guided_filter(log_lum[k], None, radius, eps_g)
+
+    _per_slice(one, log_lum.shape[0])
     return out
+
+
+def _per_slice(fn, n: int) -> None:
+    """``fn(k)`` for k in range(n) on a small thread pool (the OpenCV box filters and NumPy
+    arithmetic of each slice release the GIL)."""
+    from .._threads import parallel
+
+    parallel(fn, range(n))
 
 
 def smooth_along_z(base: np.ndarray, sigma_z: float = 1.5, truncate: float = 3.0) -> np.ndarray:
@@ -231,11 +242,19 @@ def fs_ltmo_decompose(lum, *, mask=None, eps_rel: float = 1e-6, radius: int | No
         bz = smooth_along_z(b, sigma_z, truncate)
         stat_base = bz
     else:
-        b_ref = np.stack([np.asarray(to_ref(k, b[k]), np.float32) for k in range(len(b))])
+        b_ref = np.empty_like(b)
+
+        def fwd(k):
+            b_ref[k] = to_ref(k, b[k])
+
+        _per_slice(fwd, len(b))
         stat_base = smooth_along_z(b_ref, sigma_z, truncate)
         bz = np.empty_like(b)
-        for k in range(len(b)):
+
+        def back(k):
             bz[k] = b[k] + np.asarray(to_native(k, stat_base[k] - b_ref[k]), np.float32)
+
+        _per_slice(back, len(b))
         del b_ref
     p_lo, p_hi, c = local_statistics(stat_base, mask=mask, q_lo=q_lo, q_hi=q_hi, target_range=target_range)
     return LocalDecomposition(l, b, bz, LocalStats(eps, p_lo, p_hi, c, r))
