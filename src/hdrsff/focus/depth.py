@@ -282,6 +282,24 @@ def _weighted_ls(volume, index, pos, dzm, half, log: bool):
     return mu, var, amp, ok
 
 
+def _by_rows(fn, h: int, min_rows: int = 128):
+    """``fn(row_slice)`` -> tuple of (rows, W) arrays, evaluated on row blocks in threads and
+    stacked back: for the per-pixel fits, whose NumPy arithmetic releases the GIL."""
+    from .._threads import workers
+
+    n = min(workers(), max(1, h // min_rows))
+    if n <= 1:
+        return fn(slice(0, h))
+    edges = np.linspace(0, h, n + 1).round().astype(int)
+    parts: list = [None] * n
+
+    def one(i):
+        parts[i] = fn(slice(int(edges[i]), int(edges[i + 1])))
+
+    parallel(one, range(n))
+    return tuple(np.concatenate([p[j] for p in parts], axis=0) for j in range(len(parts[0])))
+
+
 AUTO_KAPPA = 1.5
 """Adaptive support: half-width ``h = round(AUTO_KAPPA * sigma)`` slices (sigma: the 5 x 5 median of
 the three-point width), clipped to ``[1, AUTO_HMAX]``; ``h = 1`` where ``sigma < AUTO_MIN_SIGMA``."""
@@ -362,7 +380,8 @@ def _fit(volume: np.ndarray, index, method: str, z, support, step):
     if half is None:
         mu, var, amp, ok = _three_point(volume, index, pos, step, fit_log)
     else:
-        mu, var, amp, ok = _weighted_ls(volume, index, pos, dzm, half, fit_log)
+        mu, var, amp, ok = _by_rows(lambda sl: _weighted_ls(volume[:, sl], index[sl], pos, dzm, half[sl], fit_log),
+                                    h)
     if fit_log:  # parabola-on-F fallback where the Gaussian does not exist
         mu2, var2, amp2, ok2 = _three_point(volume, index, pos, 1 if half is not None else step, False)
         use2 = ~ok & ok2
