@@ -828,7 +828,13 @@ def bimodal(volume, index=None, ratio: float = BIMODAL_RATIO, separation: int = 
     idx = np.argmax(v, axis=0) if index is None else np.asarray(index).astype(np.intp)
     if p < 3:
         return np.zeros(v.shape[1:], bool)
-    v = v - (median_z(v) if median is None else np.asarray(median, np.float32))[None]
+    med = median_z(v) if median is None else np.asarray(median, np.float32)
+    return _by_rows(lambda sl: (_bimodal_rows(v[:, sl], idx[sl], med[sl], ratio, separation),), v.shape[1])[0]
+
+
+def _bimodal_rows(v, idx, med, ratio, separation):
+    p = v.shape[0]
+    v = v - med[None]
     peak = _take(v, idx)
     k = np.arange(p, dtype=np.intp)[:, None, None]
     locmax = np.empty(v.shape, bool)
