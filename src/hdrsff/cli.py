@@ -264,6 +264,7 @@ def simulate(
     seed: int = typer.Option(0, "--seed", help="Random seed (texture and noise)."),
     drift: float = typer.Option(0.0, "--drift", help="Largest random-walk stage drift, pixels."),
     magnification: float = typer.Option(0.0, "--magnification", help="Magnification change per slice (0.0025 = 0.25 %)."),
+    supersample: int = typer.Option(1, "--supersample", help="Render the optics N times finer and integrate each camera pixel (use 2 for drift studies: the drift then does not resample the camera image)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing output folder."),
 ):
     """Simulate a microscope acquisition of a specimen, with its ground truth."""
@@ -283,8 +284,11 @@ def simulate(
             raise HdrsffError("--exposures must all be positive")
     if slices < 3:
         raise HdrsffError("--slices must be at least 3")
+    if supersample < 1:
+        raise HdrsffError("--supersample must be a positive integer")
     acq = sim.simulate(scene, height=height, width=width, n_slices=slices, mode=mode, noise=noise,
-                       colour=colour, seed=seed, drift_px=drift, magnification=magnification, **kw)
+                       colour=colour, seed=seed, drift_px=drift, magnification=magnification,
+                       supersample=supersample, **kw)
     if out_dir.exists() and any(out_dir.iterdir()) and not overwrite:
         raise HdrsffError(f"{out_dir}: folder exists and is not empty (use --overwrite)")
     folder = sim.write_acquisition(acq, out_dir, overwrite=overwrite)
