@@ -391,7 +391,8 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
     worker.start()
     n = 0
     while True:
-        item = q.get()
+        with timer("wait"):
+            item = q.get()
         if item is end:
             break
         if isinstance(item, BaseException):

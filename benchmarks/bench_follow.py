@@ -1,0 +1,82 @@
+"""Keeping up with the camera: ``hdrsff reconstruct --follow`` on an acquisition written at camera speed.
+
+Run: ``.venv/bin/python benchmarks/bench_follow.py [--fps 20] [--width 1024 --height 768]``.
+
+The metal screw (14 slices x 5 exposures) is simulated once; then a writer thread "acquires" it into a new folder
+at ``--fps`` frames per second (each frame's PNG copied, then, when a slice's bracket is complete, its manifest
+rows appended), while ``hdrsff reconstruct LIVE/manifest.csv --follow --slices 14`` runs as a separate process
+from the first frame on.  Printed: the acquisition time, when the process finished, and the **latency** from the
+last frame to the finished outputs (every file of formats.md written); for comparison the same process on the
+complete stack (``--stream`` and defaults) started after the last frame.
+"""
+from __future__ import annotations
+
+import argparse
+import shutil
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--fps", type=float, default=20.0)
+    ap.add_argument("--width", type=int, default=1024)
+    ap.add_argument("--height", type=int, default=768)
+    args = ap.parse_args()
+    from hdrsff.simulate import simulate, write_acquisition
+
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        acq = simulate("screw", height=args.height, width=args.width, n_slices=14, mode="bracket", seed=0)
+        src = write_acquisition(acq, tmp / "src")
+        rows = (src / "manifest.csv").read_text().splitlines(keepends=True)
+        by_z: dict[str, list[str]] = {}
+        for r in rows[1:]:
+            by_z.setdefault(r.split(",")[1], []).append(r)
+        n_frames = len(rows) - 1
+        live = tmp / "live"
+        (live / "frames").mkdir(parents=True)
+        (live / "manifest.csv").write_text(rows[0])
+        dt = 1.0 / args.fps
+        done = {}
+
+        def camera():
+            t0 = time.perf_counter()
+            i = 0
+            for rs in by_z.values():
+                for r in rs:
+                    i += 1
+                    while time.perf_counter() < t0 + i * dt:  # frame i is read out at i / fps
+                        time.sleep(0.001)
+                    name = r.split(",")[0]
+                    shutil.copy(src / name, live / name)
+                with open(live / "manifest.csv", "a") as fh:
+                    fh.writelines(rs)
+            done["last_frame"] = time.perf_counter()
+
+        cmd = [sys.executable, "-m", "hdrsff", "reconstruct", str(live / "manifest.csv"), "--out", str(tmp / "out"),
+               "--follow", "--slices", str(len(by_z)), "-q"]
+        t_start = time.perf_counter()
+        cam = threading.Thread(target=camera)
+        cam.start()
+        subprocess.run(cmd, check=True)
+        t_end = time.perf_counter()
+        cam.join()
+        acq_s = done["last_frame"] - t_start
+        print(f"screw {args.width}x{args.height}, {n_frames} frames written at {args.fps:g} frames/s: "
+              f"acquisition {acq_s:.2f} s")
+        print(f"--follow   : finished {t_end - t_start:.2f} s after the first frame, "
+              f"latency after the last frame {t_end - done['last_frame']:.2f} s")
+        for label, extra in (("--stream", ["--stream"]), ("defaults", [])):
+            t0 = time.perf_counter()
+            subprocess.run([sys.executable, "-m", "hdrsff", "reconstruct", str(src / "manifest.csv"), "--out",
+                            str(tmp / f"out-{label}"), "-q", *extra], check=True)
+            print(f"{label:11s}: {time.perf_counter() - t0:.2f} s when started after the last frame")
+
+
+if __name__ == "__main__":
+    main()
