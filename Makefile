@@ -24,6 +24,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/bench_focus.py
 	$(PY) benchmarks/bench_reconstruct.py
 	$(PY) benchmarks/bench_hdr.py
+	$(PY) benchmarks/bench_follow.py
 
 clean:
 	rm -rf $(VENV) demo-out .pytest_cache
