@@ -174,7 +174,7 @@ class Reconstruction:
     stack: "hio.Stack"
     params: dict
     timings: dict = field(default_factory=dict)
-    hdr: HdrStage | None = None
+    hdr: HdrStage | None = None  # when aligned: display registered, radiance/saturated on each slice's own grid
     alignment: object | None = None  # hdrsff.align.Alignment when the slices were aligned
 
     def summary(self) -> dict:
