@@ -302,7 +302,6 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
     r = window // 2
 
     state = StreamingDepth()
-    tm = None
     arrived: list = []
     maps: list[np.ndarray] = []  # slice-0 grid -> slice k
     pairs: list[dict] = []
@@ -335,96 +334,108 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
                 np.copyto(disp_after, d3, where=new[..., None])
             disp_last = d3
 
-    # two threads: decode (the source's own workers) -> [merge, register] -> [tone map, focus, depth]
-    import queue
+    # a pipeline of threads: read/decode -> merge (2) -> register -> tone map -> (this thread) focus + depth
     import threading
 
-    q: queue.Queue = queue.Queue(maxsize=2)
-    end = object()
     geom: dict = {}
     resp_box = [response]
+    prev_map = [np.eye(2, 3)]
 
-    def produce():
+    calibrated = threading.Event()
+
+    def merge(item):
+        k, sl = item
+        frames = sl.frames
+        if k == 0:
+            first = np.asarray(frames[0])
+            geom.update(shape=first.shape[:2], dtype=first.dtype, channels=1 if first.ndim == 2 else first.shape[2],
+                        linear16=np.dtype(first.dtype).itemsize > 1)
+        else:
+            calibrated.wait()
         try:
-            prev_map = np.eye(2, 3)
-            for k, sl in enumerate(slices):
-                frames = sl.frames
-                if k == 0:
-                    first = np.asarray(frames[0])
-                    geom.update(shape=first.shape[:2], dtype=first.dtype,
-                                channels=1 if first.ndim == 2 else first.shape[2],
-                                linear16=np.dtype(first.dtype).itemsize > 1)
-                for a in frames:
-                    a = np.asarray(a)
-                    if a.shape[:2] != tuple(geom["shape"]) or a.dtype != geom["dtype"] or \
-                            (1 if a.ndim == 2 else a.shape[2]) != geom["channels"]:
-                        raise HdrsffError(f"{sl.sources[0].source}: frame size/type differs from the first slice's")
-                with timer("merge"):
-                    if len(frames) > 1:
-                        if any(e is None for e in sl.exposures_s):
-                            raise HdrsffError(f"{sl.sources[0].source}: no exposure time for an image of the "
-                                              f"bracket at z={sl.z_um:g} um")
-                        br = np.stack(frames)
-                        if resp_box[0] is None and not geom["linear16"]:
-                            try:
-                                resp_box[0] = calibrate([br], [sl.exposures_s])
-                            except ValueError as e:
-                                raise HdrsffError(f"{sl.sources[0].source}: camera response calibration "
-                                                  f"failed: {e}") from None
-                        rad = merge_bracket(br, sl.exposures_s, None if geom["linear16"] else resp_box[0]).radiance
-                    else:
-                        rad = None  # one frame per slice (plain SFF): no merge, no tone mapping
-                        disp = hio.to_float(frames[0])
-                with timer("register"):
-                    lin = rad if rad is not None else np.power(hio.to_gray(frames[0]), np.float32(2.2))
-                    m, info = registrar.push(lin) if align else (None, None)
-                    if m is not None:
-                        prev_map = (np.vstack([m, [0, 0, 1]]) @ np.vstack([prev_map, [0, 0, 1]]))[:2]
-                        info = {"slice": k, "neighbour": k - 1,
-                                **{a: b for a, b in info.items() if a in ("method", "cc", "note")}}
-                q.put((sl, rad if rad is not None else (disp, hio.to_gray(frames[0])), prev_map.copy(), info))
-            q.put(end)
-        except BaseException as e:  # noqa: BLE001 - handed to the consumer, which raises it
-            q.put(e)
+            for a in frames:
+                a = np.asarray(a)
+                if a.shape[:2] != tuple(geom["shape"]) or a.dtype != geom["dtype"] or \
+                        (1 if a.ndim == 2 else a.shape[2]) != geom["channels"]:
+                    raise HdrsffError(f"{sl.sources[0].source}: frame size/type differs from the first slice's")
+            with timer("merge"):
+                if len(frames) > 1:
+                    if any(e is None for e in sl.exposures_s):
+                        raise HdrsffError(f"{sl.sources[0].source}: no exposure time for an image of the "
+                                          f"bracket at z={sl.z_um:g} um")
+                    br = np.stack(frames)
+                    if k == 0 and resp_box[0] is None and not geom["linear16"]:
+                        try:
+                            resp_box[0] = calibrate([br], [sl.exposures_s])
+                        except ValueError as e:
+                            raise HdrsffError(f"{sl.sources[0].source}: camera response calibration "
+                                              f"failed: {e}") from None
+                    calibrated.set()
+                    if resp_box[0] is None and not geom["linear16"]:
+                        raise HdrsffError(f"{sl.sources[0].source}: an exposure bracket after single frames")
+                    rad = merge_bracket(br, sl.exposures_s, None if geom["linear16"] else resp_box[0]).radiance
+                    return [(k, sl, rad, None)]
+                calibrated.set()
+                # one frame per slice (plain SFF): no merge, no tone mapping
+                return [(k, sl, None, (hio.to_float(frames[0]), hio.to_gray(frames[0])))]
+        finally:
+            calibrated.set()
 
-    worker = threading.Thread(target=produce, name="hdrsff-stream", daemon=True)
-    worker.start()
+    def register(item):
+        k, sl, rad, plain = item
+        with timer("register"):
+            lin = rad if rad is not None else np.power(plain[1], np.float32(2.2))
+            m, info = registrar.push(lin) if align else (None, None)
+            if m is not None:
+                prev_map[0] = (np.vstack([m, [0, 0, 1]]) @ np.vstack([prev_map[0], [0, 0, 1]]))[:2]
+                info = {"slice": k, "neighbour": k - 1,
+                        **{a: b for a, b in info.items() if a in ("method", "cc", "note")}}
+        return [(k, sl, rad, plain, prev_map[0].copy(), info)]
+
+    tm_box: list = [None]
+    meta: dict = {}
+
+    def tone(item):
+        k, sl, rad, plain, m_k, info = item
+        meta[k] = (sl, m_k, info)
+        if plain is not None:
+            return [(k, *meta.pop(k), *plain)]
+        with timer("tonemap"):
+            if tm_box[0] is None:
+                tm_box[0] = StreamingLocal([rad], focus=True)
+            out = tm_box[0].push(rad)
+        return [(j, *meta.pop(j), v, g) for j, v, g in out]
+
+    def tone_finish():
+        if tm_box[0] is None:
+            return []
+        with timer("tonemap"):
+            out = tm_box[0].finish()
+        return [(j, *meta.pop(j), v, g) for j, v, g in out]
+
+    stage = _stage(enumerate(slices), None)  # reading / decoding in its own thread
+    stage = _stage_pool(stage, merge, 2)  # brackets merged two at a time, in order
+    stage = _stage(stage, register)
+    stage = _stage(stage, tone, tone_finish)
     n = 0
     while True:
         with timer("wait"):
-            item = q.get()
-        if item is end:
+            item = next(stage, None)
+        if item is None:
             break
-        if isinstance(item, BaseException):
-            raise item
-        sl, rad, m_k, info = item
-        if n == 0:
+        j, sl, m_j, info, v, g = item
+        if j == 0:
             shape, dtype, channels = geom["shape"], geom["dtype"], geom["channels"]
         arrived.append(sl)
-        maps.append(m_k)
+        maps.append(m_j)
         if info is not None:
             pairs.append(info)
-        if isinstance(rad, tuple):  # plain frame: measured as it is
-            measure(n, *rad)
-        else:
-            with timer("tonemap"):
-                if tm is None:
-                    tm = StreamingLocal([rad], focus=True)
-                out = tm.push(rad)
-            for j, v, g in out:
-                measure(j, v, g)
+        measure(j, v, g)
         n += 1
         progress("streaming", n, n)
-    worker.join()
     response = resp_box[0]
     if n == 0:
         raise HdrsffError(f"{source}: no slice arrived")
-    if tm is not None:
-        with timer("tonemap"):
-            rest = tm.finish()
-        for j, v, g in rest:
-            measure(j, v, g)
-
     P = n
     ref = P // 2
     z = np.array([a.z_um for a in arrived], np.float64)
@@ -490,3 +501,59 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
 _PEAK_RATIO_DB = 3.0
 """Pixels whose focus peak is less than this far (dB) above the curve's mean are refilled from
 reliable neighbours (a flat curve: no texture, or saturated in every exposure)."""
+
+
+def _stage(items, fn=None, finish=None, maxsize: int = 2):
+    """Run one stage of the stream in its own thread: ``fn(item)`` -> list of outputs for each input
+    (``None``: pass the items through, e.g. to pull a reading generator in the background), then
+    ``finish()`` -> the last outputs.  Yields the outputs in order; an exception in the stage is
+    raised in the consumer."""
+    import queue
+    import threading
+
+    q: queue.Queue = queue.Queue(maxsize=maxsize)
+    end = object()
+
+    def run():
+        try:
+            for it in items:
+                for out in ([it] if fn is None else fn(it)):
+                    q.put(out)
+            if finish is not None:
+                for out in finish():
+                    q.put(out)
+            q.put(end)
+        except BaseException as e:  # noqa: BLE001 - re-raised in the consumer
+            q.put(_Failed(e))
+
+    threading.Thread(target=run, name="hdrsff-stream", daemon=True).start()
+    while True:
+        out = q.get()
+        if out is end:
+            return
+        if isinstance(out, _Failed):
+            raise out.error
+        yield out
+
+
+@dataclass
+class _Failed:
+    error: BaseException
+
+
+def _stage_pool(items, fn, workers: int = 2):
+    """Like :func:`_stage` with ``fn`` on ``workers`` threads at once; outputs stay in input order."""
+    from collections import deque
+    from concurrent.futures import ThreadPoolExecutor
+
+    def run():
+        with ThreadPoolExecutor(workers, thread_name_prefix="hdrsff-merge") as ex:
+            pending: deque = deque()
+            for it in items:
+                pending.append(ex.submit(fn, it))
+                while len(pending) > workers:
+                    yield from pending.popleft().result()
+            while pending:
+                yield from pending.popleft().result()
+
+    return _stage(run(), None)
