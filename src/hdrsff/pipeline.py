@@ -104,21 +104,18 @@ def hdr_stage(stack, *, response=None, tonemap: str = DEFAULT_TONEMAP, response_
     radiance = np.empty(shape, np.float32)
     saturated = np.empty((P, H, W), bool)
     with timer("merge"):
-        done = [0]
+        from concurrent.futures import ThreadPoolExecutor
+
+        from ._threads import workers
 
         def merge_one(k):
             m = merge_bracket(brackets[k], exposures[k], response)
             radiance[k] = m.radiance
             saturated[k] = m.saturated
 
-        from concurrent.futures import ThreadPoolExecutor
-
-        from ._threads import workers
-
         with ThreadPoolExecutor(workers()) as ex:  # NumPy / OpenCV release the GIL
-            for _ in ex.map(merge_one, range(P)):
-                done[0] += 1
-                progress("merging", done[0], P)
+            for done, _ in enumerate(ex.map(merge_one, range(P)), 1):
+                progress("merging", done, P)
     thumb = list(brackets[stack.reference_index])
     from .tonemap import get as get_tonemapper
 
