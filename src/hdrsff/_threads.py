@@ -14,15 +14,17 @@ def workers() -> int:
     return max(1, min(4, n))
 
 
-def parallel(fn, items, n_workers: int | None = None) -> None:
-    """``fn(item)`` for every item, on up to ``n_workers`` threads (default :func:`workers`);
-    exceptions propagate."""
+def pmap(fn, items, n_workers: int | None = None) -> list:
+    """``[fn(item) for item in items]`` on up to ``n_workers`` threads (default :func:`workers`),
+    in order; exceptions propagate."""
     items = list(items)
     n = min(len(items), n_workers or workers())
     if n <= 1:
-        for it in items:
-            fn(it)
-        return
+        return [fn(it) for it in items]
     with ThreadPoolExecutor(n) as ex:
-        for _ in ex.map(fn, items):
-            pass
+        return list(ex.map(fn, items))
+
+
+def parallel(fn, items, n_workers: int | None = None) -> None:
+    """``fn(item)`` for every item, on up to ``n_workers`` threads (default :func:`workers`)."""
+    pmap(fn, items, n_workers)

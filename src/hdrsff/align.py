@@ -925,23 +925,16 @@ def _fine_pair(sa: _Slice, sb: _Slice, m, *, model: str, equalise: bool, window:
 
 
 def _pmap(fn, items, workers):
-    """``[fn(x) for x in items]``, on a thread pool when ``workers`` > 1 (OpenCV and the large numpy
-    operations release the GIL)."""
-    items = list(items)
-    if workers <= 1 or len(items) < 2:
-        return [fn(x) for x in items]
-    from concurrent.futures import ThreadPoolExecutor
+    """``[fn(x) for x in items]`` on ``workers`` threads (:func:`hdrsff._threads.pmap`)."""
+    from ._threads import pmap
 
-    with ThreadPoolExecutor(max_workers=workers) as ex:
-        return list(ex.map(fn, items))
+    return pmap(fn, items, workers)
 
 
 def _workers(workers) -> int:
-    if workers is None:
-        import os
+    from ._threads import workers as default
 
-        return max(1, min(4, os.cpu_count() or 1))
-    return max(1, int(workers))
+    return default() if workers is None else max(1, int(workers))
 
 
 def _linear_stack(images, linear, domain, f):
