@@ -312,8 +312,8 @@ tails and the Guo fit is biased.  Measured: depth on the simulated letter's card
 -> 0.114 slices."""
 
 
-def _auto_half(volume, index, pos, dzm) -> np.ndarray:
-    mu, var, amp, ok = _three_point(volume, index, pos, 1, True)
+def _auto_half(volume, index, pos, dzm, tp=None) -> np.ndarray:
+    mu, var, amp, ok = _three_point(volume, index, pos, 1, True) if tp is None else tp
     sig = np.where(ok & (var > 0), np.sqrt(np.maximum(var, 0)) / np.float32(dzm), np.float32(1)).astype(np.float32)
     sig = cv2.medianBlur(np.ascontiguousarray(sig), 5) if min(sig.shape) >= 3 else sig
     h = np.clip(np.rint(AUTO_KAPPA * sig), 1, AUTO_HMAX).astype(np.int32)
@@ -325,7 +325,7 @@ END_MARGIN = 2.0
 the reliability; the depth itself is clamped to the end."""
 
 
-def _end_fit(volume, index, pos, dzm, f0, mu, var, amp, ok):
+def _end_fit(volume, index, pos, dzm, f0, mu, var, amp, ok, tp=None):
     """Peaks at the first or last slice: the one-sided fit (:func:`interpolate_peak`, Notes).
 
     Where the argmax is an end slice the focus curve is monotone towards that end: the surface lies
@@ -339,7 +339,7 @@ def _end_fit(volume, index, pos, dzm, f0, mu, var, amp, ok):
     end = (index == 0) | (index == p - 1)
     if p < 3 or not end.any():
         return mu, var, amp, ok
-    mu_e, var_e, amp_e, ok_e = _three_point(volume, index, pos, 1, True)
+    mu_e, var_e, amp_e, ok_e = _three_point(volume, index, pos, 1, True) if tp is None else tp
     f_nb = _take(volume, np.where(index == 0, 1, p - 2))
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = f_nb / f0
@@ -370,15 +370,17 @@ def _fit(volume: np.ndarray, index, method: str, z, support, step):
     if int(step) < 1:
         raise ValueError(f"step must be >= 1, got {step}")
     pos, dzm = _positions(p, z)
+    fit_log = method != "parabola"
+    tp = _three_point(volume, index, pos, 1, True) if (support == "auto" or fit_log) else None  # shared below
     if support == "auto":
-        half = _auto_half(volume, index, pos, dzm)
+        half = _auto_half(volume, index, pos, dzm, tp)
     else:
         if int(support) < 1:
             raise ValueError(f"support must be 'auto' or a half-width >= 1, got {support!r}")
         half = None if int(support) == 1 else np.full((h, w), int(support), np.int32)
-    fit_log = method != "parabola"
     if half is None:
-        mu, var, amp, ok = _three_point(volume, index, pos, step, fit_log)
+        mu, var, amp, ok = tp if (fit_log and int(step) == 1 and p >= 3) else _three_point(volume, index, pos, step,
+                                                                                             fit_log)
     else:
         mu, var, amp, ok = _by_rows(lambda sl: _weighted_ls(volume[:, sl], index[sl], pos, dzm, half[sl], fit_log),
                                     h)
@@ -390,7 +392,7 @@ def _fit(volume: np.ndarray, index, method: str, z, support, step):
         amp = np.where(use2, amp2, amp)
         ok = ok | ok2
     if fit_log:
-        mu, var, amp, ok = _end_fit(volume, index, pos, dzm, f0, mu, var, amp, ok)
+        mu, var, amp, ok = _end_fit(volume, index, pos, dzm, f0, mu, var, amp, ok, tp)
     if z is None:
         sub = mu
         centre = mu
