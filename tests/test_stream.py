@@ -168,3 +168,14 @@ def test_follow_a_folder_of_plain_frames(tmp_path):
     np.testing.assert_allclose(got.depth, ref.depth, rtol=0, atol=1e-3)  # 1 nm: z = k dz in float32
     h = np.asarray(acq.specimen.height_um, np.float64) - acq.z_um[0]
     assert np.sqrt(np.mean((got.depth - h) ** 2)) / dz < 1.5
+
+
+def test_stream_rejects_bad_options_in_one_line(acquisition):
+    from hdrsff.errors import HdrsffError
+
+    _, folder = acquisition
+    st = hio.load_stack(folder / "manifest.csv")
+    for kw, msg in (({"focus": "LAP3"}, "stack operator"), ({"align_model": "warp"}, "alignment model"),
+                    ({"window": 4}, "odd")):
+        with pytest.raises(HdrsffError, match=msg):
+            reconstruct_stream(stack_slices(st), **kw)

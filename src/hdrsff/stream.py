@@ -278,7 +278,7 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
     hdrsff.pipeline.Reconstruction (``result`` holds the streaming estimates; ``alignment``
     the composed maps onto the reference grid).
     """
-    from .align import Alignment, PairRegistrar, coverage_mask, unwarp_slice, warp_slice
+    from .align import MODELS, Alignment, PairRegistrar, coverage_mask, unwarp_slice, warp_slice
     from .focus import focus_volume, get_operator
     from .focus.depth import (EDGE_SIGMA_RANGE, POINT_OPERATORS, DepthResult, aggregate_slice,
                               fill_unreliable, index_to_z)
@@ -292,7 +292,9 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
     except KeyError as e:
         raise HdrsffError(str(e.args[0])) from None
     if op.kind == "stack":
-        raise HdrsffError(f"--follow: {op.name} is a stack operator (it needs the neighbouring slices); pick another")
+        raise HdrsffError(f"streaming: {op.name} is a stack operator (it needs the neighbouring slices); pick another")
+    if align_model not in MODELS:
+        raise HdrsffError(f"unknown alignment model {align_model!r}; choose one of {', '.join(MODELS)}")
     if window < 1 or window % 2 == 0:
         raise HdrsffError(f"--window must be a positive odd number of pixels, got {window}")
     progress = progress or (lambda *a: None)
