@@ -190,7 +190,12 @@ def compose(log_lum, base_z, p_hi: float, compression: float, detail_gain: float
     b = np.asarray(base_z, dtype=np.float32)
     c = np.float32(compression)
     g = np.float32(detail_gain)
-    x = c * (b - np.float32(p_hi)) + g * (l - b)
+    x = np.subtract(l, b, dtype=np.float32)  # g (l - b) + c (b - p_hi), two arrays at a time
+    x *= g
+    t = np.subtract(b, np.float32(p_hi), dtype=np.float32)
+    t *= c
+    x += t
+    del t
     np.minimum(x, 0, out=x)  # Y <= 1; also keeps 10^x from overflowing
     x *= np.float32(math.log(10.0))
     return np.exp(x, out=x)
@@ -249,13 +254,17 @@ def fs_ltmo_decompose(lum, *, mask=None, eps_rel: float = 1e-6, radius: int | No
 
         _per_slice(fwd, len(b))
         stat_base = smooth_along_z(b_ref, sigma_z, truncate)
+        p_lo, p_hi, c = local_statistics(stat_base, mask=mask, q_lo=q_lo, q_hi=q_hi, target_range=target_range)
+        np.subtract(stat_base, b_ref, out=b_ref)  # the z-smoothing's correction, on the reference grid
+        del stat_base
         bz = np.empty_like(b)
 
         def back(k):
-            bz[k] = b[k] + np.asarray(to_native(k, stat_base[k] - b_ref[k]), np.float32)
+            bz[k] = b[k] + np.asarray(to_native(k, b_ref[k]), np.float32)
 
         _per_slice(back, len(b))
         del b_ref
+        return LocalDecomposition(l, b, bz, LocalStats(eps, p_lo, p_hi, c, r))
     p_lo, p_hi, c = local_statistics(stat_base, mask=mask, q_lo=q_lo, q_hi=q_hi, target_range=target_range)
     return LocalDecomposition(l, b, bz, LocalStats(eps, p_lo, p_hi, c, r))
 
@@ -417,7 +426,8 @@ def local_outputs(radiance, *, decades: float = SFF_DECADES, to_ref=None, to_nat
         raise ValueError(f"radiance must be a (P, H, W) or (P, H, W, 3) stack, got shape {rad.shape}")
     if not np.isfinite(rad).all():
         raise ValueError("radiance contains NaN or infinite values")
-    rad = np.maximum(rad, 0)
+    if rad.size and float(rad.min()) < 0:  # merged radiance is >= 0: no copy then
+        rad = np.maximum(rad, 0)
     colour = rad.ndim == 4
     lum = luminance(rad, colour=colour)
     detail_gain = params.pop("detail_gain", 1.0)
@@ -427,11 +437,16 @@ def local_outputs(radiance, *, decades: float = SFF_DECADES, to_ref=None, to_nat
         y = np.zeros(lum.shape, np.float32)
     else:
         dec = fs_ltmo_decompose(lum, to_ref=to_ref, to_native=to_native, **params)
-        y = compose(dec.log_lum, dec.base_z, dec.stats.p_hi, dec.stats.compression, detail_gain)
-        del dec
+        l, bz, st = dec.log_lum, dec.base_z, dec.stats
+        del dec  # the per-slice base b is not needed any more
+        y = compose(l, bz, st.p_hi, st.compression, detail_gain)
+        del l, bz
     focus = log_encode(y, decades)
-    out = restore_colour(rad, lum, y, saturation) if colour else y
-    return encode(out, "gamma", display_gamma), focus
+    if colour:
+        return encode(restore_colour(rad, lum, y, saturation), "gamma", display_gamma), focus
+    np.clip(y, 0.0, 1.0, out=y)  # gamma_encode, in place: y is ours
+    np.power(y, np.float32(1.0 / float(display_gamma)), out=y, dtype=np.float32)
+    return y, focus
 
 
 # --------------------------------------------------------------------------------------------
