@@ -307,7 +307,10 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
     arrived: list = []
     maps: list[np.ndarray] = []  # slice-0 grid -> slice k
     pairs: list[dict] = []
-    registrar = PairRegistrar(model=align_model)
+    # registration at <= 256 px: 3-4x cheaper than the batch's 512 px for the same depth (drifting screw,
+    # 512 x 384, drift 10 px + 0.25 %/slice: depth RMSE 0.358 vs 0.366 z-steps over the covered pixels,
+    # largest corner error 0.90 vs 0.79 px -- the chain has no stack-wide magnification fit either way)
+    registrar = PairRegistrar(model=align_model, max_size=STREAM_REGISTRATION_SIZE)
     disp_best = disp_before = disp_after = disp_last = None
     shape = channels = dtype = None
 
@@ -499,6 +502,9 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
                           all_in_focus=aif.astype(np.float32), result=result, stack=st, params=params,
                           timings=timer.t, hdr=None, alignment=alignment)
 
+
+STREAM_REGISTRATION_SIZE = 256
+"""Working size (px, longer side) of the stream's slice-to-slice registration."""
 
 _PEAK_RATIO_DB = 3.0
 """Pixels whose focus peak is less than this far (dB) above the curve's mean are refilled from
