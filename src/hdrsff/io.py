@@ -220,8 +220,10 @@ class Stack:
         """Decode the frames of slice ``k`` (shortest exposure first), sequentially."""
         return [self.read(f) for f in self.slices[k].frames]
 
-    def iter_slices(self, threads: int | None = None, prefetch: int = 2) -> Iterator[tuple[int, list[np.ndarray]]]:
-        """Yield ``(k, [arrays of slice k's frames])`` for every slice, in z order.
+    def iter_slices(self, threads: int | None = None, prefetch: int = 2,
+                    indices=None) -> Iterator[tuple[int, list[np.ndarray]]]:
+        """Yield ``(k, [arrays of slice k's frames])`` for every slice, in z order (or for the slices
+        ``indices``, in that order).
 
         Frames are decoded by :meth:`read` in a pool of ``threads`` threads (default
         ``min(8, cpu count)``; OpenCV and tifffile release the GIL while decoding), at most
@@ -229,21 +231,22 @@ class Stack:
         ``prefetch + 1`` slices are held by the reader, never the whole stack.  Closing the
         generator early (``break``) cancels the reads not yet started.
         """
-        n = self.n_slices
+        order = list(range(self.n_slices)) if indices is None else [int(i) for i in indices]
+        n = len(order)
         workers = int(threads) if threads else min(8, os.cpu_count() or 1)
         prefetch = max(0, int(prefetch))
         pool = ThreadPoolExecutor(max_workers=max(1, workers), thread_name_prefix="hdrsff-read")
         pending: dict[int, list] = {}
         submitted = 0
         try:
-            for k in range(n):
-                while submitted < n and submitted <= k + prefetch:
-                    pending[submitted] = [pool.submit(self.read, f) for f in self.slices[submitted].frames]
+            for i in range(n):
+                while submitted < n and submitted <= i + prefetch:
+                    pending[submitted] = [pool.submit(self.read, f) for f in self.slices[order[submitted]].frames]
                     submitted += 1
-                futures = pending.pop(k)
+                futures = pending.pop(i)
                 arrays = [fut.result() for fut in futures]
                 del futures
-                yield k, arrays
+                yield order[i], arrays
                 arrays = None  # noqa: F841  (drop our reference before decoding further)
         finally:
             for futures in pending.values():

@@ -86,13 +86,16 @@ def hdr_stage(stack, *, response=None, tonemap: str = DEFAULT_TONEMAP, response_
         raise HdrsffError(f"{stack.source}: float images cannot be merged as exposure brackets")
     P = stack.n_slices
     brackets = [None] * P
-    with timer("read"):
-        for k, frames in stack.iter_slices():
-            brackets[k] = np.stack(frames)
-            progress("reading", k + 1, P)
-    if not linear and response is None:
+    need_curve = not linear and response is None
+    idx = _calibration_slices(P) if need_curve else []
+    if need_curve:
+        # the calibration slices first (spread over z), so that the others merge while they are decoded
+        with timer("read"):
+            from ._threads import pmap
+
+            for i, frames in zip(idx, pmap(stack.read_slice, idx, 4)):
+                brackets[i] = np.stack(frames)
         with timer("calibrate"):
-            idx = _calibration_slices(P)
             try:
                 response = calibrate([brackets[i] for i in idx], [exposures[i] for i in idx], method=response_method)
             except ValueError as e:
@@ -103,19 +106,25 @@ def hdr_stage(stack, *, response=None, tonemap: str = DEFAULT_TONEMAP, response_
     shape = (P, H, W) if C == 1 else (P, H, W, C)
     radiance = np.empty(shape, np.float32)
     saturated = np.empty((P, H, W), bool)
-    with timer("merge"):
-        from concurrent.futures import ThreadPoolExecutor
+    from concurrent.futures import ThreadPoolExecutor
 
-        from ._threads import workers
+    from ._threads import workers
 
-        def merge_one(k):
-            m = merge_bracket(brackets[k], exposures[k], response)
-            radiance[k] = m.radiance
-            saturated[k] = m.saturated
+    def merge_one(k):
+        m = merge_bracket(brackets[k], exposures[k], response)
+        radiance[k] = m.radiance
+        saturated[k] = m.saturated
 
-        with ThreadPoolExecutor(workers()) as ex:  # NumPy / OpenCV release the GIL
-            for done, _ in enumerate(ex.map(merge_one, range(P)), 1):
-                progress("merging", done, P)
+    # "merge" includes decoding the slices that were not read for the calibration: they overlap
+    with timer("merge"), ThreadPoolExecutor(workers()) as ex:  # NumPy / OpenCV release the GIL
+        futures = [ex.submit(merge_one, i) for i in idx]
+        rest = [k for k in range(P) if brackets[k] is None]
+        for k, frames in stack.iter_slices(indices=rest):
+            brackets[k] = np.stack(frames)
+            futures.append(ex.submit(merge_one, k))
+        for done, fut in enumerate(futures, 1):
+            fut.result()
+            progress("merging", done, P)
     thumb = list(brackets[stack.reference_index])
     from .tonemap import get as get_tonemapper
 
