@@ -446,7 +446,7 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
     z = np.array([a.z_um for a in arrived], np.float64)
     order_ok = np.all(np.diff(z) > 0) or np.all(np.diff(z) < 0)
     if P > 1 and not order_ok:
-        raise HdrsffError(f"{source}: --follow needs the slices in increasing (or decreasing) z")
+        raise HdrsffError(f"{source}: streaming needs the slices in increasing (or decreasing) z order")
     with timer("depth"):
         sub, rel, idx = state.result()
         # all-in-focus: the display at the peak, blended with its neighbour towards the sub-slice peak
@@ -454,8 +454,7 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
         aif = np.where(t >= 0, disp_best * (1 - t) + disp_after * t, disp_best * (1 + t) - disp_before * t)
         aif = np.clip(aif, 0, 1).astype(np.float32)
         reliable = rel >= np.float32(_PEAK_RATIO_DB)
-        zz = z if z[-1] > z[0] or P == 1 else z  # index_to_z interpolates along the arrival order
-        depth0 = index_to_z(sub, zz)
+        depth0 = index_to_z(sub, z)  # the fractional index runs along the arrival order
         guide = disp_best.mean(axis=-1)
         depth0 = fill_unreliable(depth0, reliable, guide)
     # onto the reference slice's grid: slice-0 grid -> ref grid is maps[ref]^-1
