@@ -200,3 +200,28 @@ def test_cli_info(cone):
     assert r.returncode == 0, r.stderr
     info = json.loads(r.stdout)
     assert info["n_slices"] == 15 and info["width"] == 112 and info["height"] == 96
+
+
+def test_save_radiance_and_tonemapped_of_a_drifting_colour_stack(tmp_path):
+    """--save-radiance / --save-tonemapped: one registered page per slice, the reference slice unchanged."""
+    import tifffile
+
+    from hdrsff.pipeline import write_outputs
+    from hdrsff.simulate.acquire import simulate, write_acquisition
+
+    acq = simulate("letter", height=64, width=80, n_slices=5, seed=1, colour=True, drift_px=2)
+    write_acquisition(acq, tmp_path / "a")
+    rec = hdrsff.reconstruct(tmp_path / "a" / "manifest.csv")
+    native = rec.hdr.radiance.copy()  # on each slice's own grid until written
+    native_ref = native[rec.stack.reference_index]
+    paths = write_outputs(rec, tmp_path / "o", save_radiance=True, save_tonemapped=True, report=False)
+    rad = tifffile.imread(paths["radiance"])
+    assert rad.shape == (5, 64, 80, 3) and rad.dtype == np.float32
+    np.testing.assert_array_equal(rad[rec.stack.reference_index], native_ref)  # the reference grid is its own
+    assert len(list(paths["radiance_hdr"].glob("slice_*.hdr"))) == 5
+    assert len(list(paths["tonemapped"].glob("slice_*.png"))) == 5
+    # registered: the neighbours of the reference correlate with it better than as recorded
+    lum, raw = rad.mean(-1)[:, 4:-4, 4:-4], native.mean(-1)[:, 4:-4, 4:-4]
+    ref = lum[rec.stack.reference_index].ravel()
+    for k in (1, 3):
+        assert np.corrcoef(lum[k].ravel(), ref)[0, 1] > np.corrcoef(raw[k].ravel(), ref)[0, 1]

@@ -65,6 +65,7 @@ __all__ = [
     "write_png",
     "write_json",
     "IMAGE_SUFFIXES",
+    "write_tiff_stack",
     "LUMA_WEIGHTS",
     "MIN_SLICES",
 ]
@@ -1292,6 +1293,27 @@ def write_tiff(path, array, *, resolution_um: float | None = None, description: 
     with _writing(path) as tmp:
         tifffile.imwrite(tmp, np.ascontiguousarray(arr), photometric=photometric, description=description,
                          metadata=None, **kwargs)
+    return path
+
+
+def write_tiff_stack(path, stack, *, description: str | None = None) -> Path:
+    """Write a stack ``(P, H, W)`` or ``(P, H, W, 3)`` as a multi-page TIFF (one page per slice, float32 /
+    uint8 / uint16 as for :func:`write_tiff`), atomically.  :func:`read_tiff_stack` reads it back."""
+    import tifffile
+
+    arr = np.asarray(stack)
+    if arr.dtype.kind == "f":
+        arr = arr.astype(np.float32, copy=False)
+    elif arr.dtype not in (np.uint8, np.uint16):
+        raise TypeError(f"write_tiff_stack writes float32, uint8 or uint16 data, not {arr.dtype}")
+    if not (arr.ndim == 3 or (arr.ndim == 4 and arr.shape[3] == 3)):
+        raise ValueError(f"write_tiff_stack expects (P, H, W) or (P, H, W, 3), got shape {arr.shape}")
+    path = Path(path)
+    with _writing(path) as tmp:
+        with tifffile.TiffWriter(tmp) as tw:
+            for page in arr:
+                tw.write(np.ascontiguousarray(page), photometric="rgb" if arr.ndim == 4 else "minisblack",
+                         description=description, metadata=None)
     return path
 
 

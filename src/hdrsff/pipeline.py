@@ -556,7 +556,8 @@ def _write_hdr_extras(rec: Reconstruction, out: Path, save_radiance: bool, save_
             hdr.radiance = apply_alignment(hdr.radiance, hdr.alignment)
             hdr.saturated = apply_alignment(hdr.saturated.view(np.uint8), hdr.alignment, interpolation=0).astype(bool)
             hdr.alignment = None
-        hio.write_tiff(paths["radiance"], hdr.radiance, description="hdrsff relative radiance per slice (z, y, x[, c])")
+        hio.write_tiff_stack(paths["radiance"], hdr.radiance,
+                             description="hdrsff relative radiance per slice (z, y, x[, c])")
         d = out / "radiance"
         d.mkdir(exist_ok=True)
         for k, r in enumerate(hdr.radiance):
