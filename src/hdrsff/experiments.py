@@ -317,34 +317,27 @@ def table1_records(specimens=EXPERIMENT_SPECIMENS, seeds=3, operators=TABLE1_OPE
     settings = settings or Settings()
     seeds = _seeds(seeds)
     ops = [str(o).upper() for o in operators]
-    total = len(specimens) * len(seeds) * (2 + 2 * len(ops))
-    done = 0
+    ticks = _Ticks(progress, len(specimens) * len(seeds) * (2 + 2 * len(ops)))
     rows = []
-    with _workdir(workdir) as wd:
-        for spec in specimens:
-            for seed in seeds:
-                _tick(progress, done, total, f"{spec} seed {seed}: simulating")
-                trial = acquire(spec, seed, settings, wd)
-                done += 1
-                _tick(progress, done, total, f"{spec} seed {seed}: HDR stage")
-                from .pipeline import load_focus_stack
+    for spec, seed, trial in _trials(specimens, seeds, settings, workdir, ticks):
+        from .pipeline import load_focus_stack
 
-                grey = {"hdr": load_focus_stack(trial.hdr_stack).grey,
-                        "normal": load_focus_stack(trial.plain_stack).grey}
-                done += 1
-                for mode in ("hdr", "normal"):
-                    stack = trial.hdr_stack if mode == "hdr" else trial.plain_stack
-                    for op in ops:
-                        _tick(progress, done, total, f"{spec} seed {seed}: {mode} {op}")
-                        t0 = time.perf_counter()
-                        d = depth_map(grey[mode], trial.z_um, op, window=settings.window,
-                                      reference_index=stack.reference_index)
-                        rows.append({"specimen": spec, "seed": seed, "mode": mode, "operator": op,
-                                     **score(d, trial), "seconds": time.perf_counter() - t0})
-                        if on_depth is not None:
-                            on_depth(trial, mode, op, d)
-                        done += 1
-                _tick(progress, done, total, f"{spec} seed {seed}: done")
+        grey = {"hdr": load_focus_stack(trial.hdr_stack).grey,
+                "normal": load_focus_stack(trial.plain_stack).grey}
+        ticks.advance()
+        for mode in ("hdr", "normal"):
+            stack = trial.hdr_stack if mode == "hdr" else trial.plain_stack
+            for op in ops:
+                ticks.show(f"{spec} seed {seed}: {mode} {op}")
+                t0 = time.perf_counter()
+                d = depth_map(grey[mode], trial.z_um, op, window=settings.window,
+                              reference_index=stack.reference_index)
+                rows.append({"specimen": spec, "seed": seed, "mode": mode, "operator": op,
+                             **score(d, trial), "seconds": time.perf_counter() - t0})
+                if on_depth is not None:
+                    on_depth(trial, mode, op, d)
+                ticks.advance()
+        ticks.show(f"{spec} seed {seed}: done")
     return rows
 
 
@@ -372,37 +365,56 @@ def table2_records(specimens=EXPERIMENT_SPECIMENS, seeds=3, tonemappers=None, se
     seeds = _seeds(seeds)
     tms = [get_tonemapper(t).name for t in (tonemappers or TONEMAPPERS)]
     op = str(operator).upper()
-    total = len(specimens) * len(seeds) * (2 + len(tms))
-    done = 0
+    ticks = _Ticks(progress, len(specimens) * len(seeds) * (2 + len(tms)))
     rows = []
+    for spec, seed, trial in _trials(specimens, seeds, settings, workdir, ticks):
+        t0 = time.perf_counter()
+        fs = load_focus_stack(trial.hdr_stack, tonemap=DEFAULT_TONEMAP)
+        t_default = time.perf_counter() - t0
+        plain = load_focus_stack(trial.plain_stack).grey
+        d = depth_map(plain, trial.z_um, op, window=settings.window,
+                      reference_index=trial.plain_stack.reference_index)
+        rows.append({"specimen": spec, "seed": seed, "mode": "normal", "tonemap": "", "operator": op,
+                     **score(d, trial), "seconds": 0.0})
+        ticks.advance()
+        for tm in tms:
+            ticks.show(f"{spec} seed {seed}: {tm}")
+            t0 = time.perf_counter()
+            grey = fs.grey if tm == DEFAULT_TONEMAP else tonemapped_grey(trial.hdr_stack, fs.hdr, tm)
+            d = depth_map(grey, trial.z_um, op, window=settings.window,
+                          reference_index=trial.hdr_stack.reference_index)
+            secs = time.perf_counter() - t0 + (t_default if tm == DEFAULT_TONEMAP else 0.0)
+            rows.append({"specimen": spec, "seed": seed, "mode": "hdr", "tonemap": tm, "operator": op,
+                         **score(d, trial), "seconds": secs})
+            ticks.advance()
+        ticks.show(f"{spec} seed {seed}: done")
+    return rows
+
+
+class _Ticks:
+    """Progress of an experiment: ``show(label)`` reports ``(done, total, label)``, ``advance()`` counts."""
+
+    def __init__(self, progress, total: int):
+        self.progress, self.total, self.done = progress, int(total), 0
+
+    def show(self, label: str) -> None:
+        _tick(self.progress, self.done, self.total, label)
+
+    def advance(self) -> None:
+        self.done += 1
+
+
+def _trials(specimens, seeds, settings, workdir, ticks: _Ticks):
+    """``(specimen, seed, trial)`` for every specimen and seed, simulated into ``workdir`` (a temporary
+    folder by default); reports "simulating" and "HDR stage" (the caller advances past the latter)."""
     with _workdir(workdir) as wd:
         for spec in specimens:
             for seed in seeds:
-                _tick(progress, done, total, f"{spec} seed {seed}: simulating")
+                ticks.show(f"{spec} seed {seed}: simulating")
                 trial = acquire(spec, seed, settings, wd)
-                done += 1
-                _tick(progress, done, total, f"{spec} seed {seed}: HDR stage")
-                t0 = time.perf_counter()
-                fs = load_focus_stack(trial.hdr_stack, tonemap=DEFAULT_TONEMAP)
-                t_default = time.perf_counter() - t0
-                plain = load_focus_stack(trial.plain_stack).grey
-                d = depth_map(plain, trial.z_um, op, window=settings.window,
-                              reference_index=trial.plain_stack.reference_index)
-                rows.append({"specimen": spec, "seed": seed, "mode": "normal", "tonemap": "", "operator": op,
-                             **score(d, trial), "seconds": 0.0})
-                done += 1
-                for tm in tms:
-                    _tick(progress, done, total, f"{spec} seed {seed}: {tm}")
-                    t0 = time.perf_counter()
-                    grey = fs.grey if tm == DEFAULT_TONEMAP else tonemapped_grey(trial.hdr_stack, fs.hdr, tm)
-                    d = depth_map(grey, trial.z_um, op, window=settings.window,
-                                  reference_index=trial.hdr_stack.reference_index)
-                    secs = time.perf_counter() - t0 + (t_default if tm == DEFAULT_TONEMAP else 0.0)
-                    rows.append({"specimen": spec, "seed": seed, "mode": "hdr", "tonemap": tm, "operator": op,
-                                 **score(d, trial), "seconds": secs})
-                    done += 1
-                _tick(progress, done, total, f"{spec} seed {seed}: done")
-    return rows
+                ticks.advance()
+                ticks.show(f"{spec} seed {seed}: HDR stage")
+                yield spec, seed, trial
 
 
 @contextlib.contextmanager
