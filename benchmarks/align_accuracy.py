@@ -8,6 +8,11 @@ slices, the time of the whole reconstruction and of its alignment stage, and the
 unaligned, the still stack aligned, the drifting stack aligned.
 
     .venv/bin/python benchmarks/align_accuracy.py [--seeds 0 1 2] [--specimens screw dome]
+
+``--still``: what leaving a small motion uncorrected costs (the tolerance of
+:func:`hdrsff.align.align_if_moving`): stacks drifting by 0, 0.25, 0.5 and 1 px at most, and one
+with 0.02 % magnification per slice, reconstructed with the alignment forced on and off; prints the
+largest true corner motion, the motion the 256 px probe reads, what the defaults did, and both RMSEs.
 """
 from __future__ import annotations
 
@@ -29,7 +34,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--specimens", nargs="+", default=["screw", "dome"])
+    ap.add_argument("--still", action="store_true", help="the small-motion table instead")
     args = ap.parse_args()
+    if args.still:
+        return small_motion(args)
     print(f"{'specimen':8} {'seed':>4} {'corner px':>9} {'still':>7} {'still+al':>8} {'drift+al':>8} "
           f"{'ratio':>6} {'t_rec s':>7} {'t_align s':>9}")
     ratios = []
@@ -61,6 +69,37 @@ def main() -> None:
                 print(f"{name:8} {seed:4d} {err:9.3f} {a:7.4f} {b:8.4f} {c:8.4f} {c / a:6.3f} {t:7.2f} "
                       f"{rd.timings.get('align', 0.0):9.2f}", flush=True)
     print(f"worst drift / still ratio: {max(ratios):.3f}")
+
+
+def small_motion(args) -> None:
+    from hdrsff.align import STILL_PX
+
+    print(f"{'specimen':8} {'seed':>4} {'drift':>5} {'mag':>6} {'true px':>7} {'probe px':>8} {'default':>8} "
+          f"{'aligned':>7} {'not al.':>7} {'ratio':>6}   (tolerance {STILL_PX} px)")
+    eye = np.eye(2, 3)
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in args.specimens:
+            for seed in args.seeds:
+                for d, mag in [(0.0, 0.0), (0.25, 0.0), (0.5, 0.0), (1.0, 0.0), (0.0, 0.0002)]:
+                    acq = simulate(name, height=H, width=W, seed=seed, drift_px=d, magnification=mag, supersample=2)
+                    root = Path(tmp) / f"{name}{seed}_{d}_{mag}"
+                    write_acquisition(acq, root)
+                    man = root / "manifest.csv"
+                    h = np.asarray(acq.specimen.height_um, np.float64)
+                    dz = float(np.mean(np.diff(acq.z_um)))
+                    maps = acq.params.get("slice_affine")
+                    true_px = 0.0 if maps is None else max(corner_error(m, eye, (H, W)) for m in maps)
+
+                    def rmse(r):
+                        return float(np.sqrt(np.mean((np.asarray(r.depth, np.float64) - h) ** 2)) / dz)
+
+                    ra = hdrsff.reconstruct(man, align=True, align_still_px=None)
+                    rn = hdrsff.reconstruct(man, align=False)
+                    rd = hdrsff.reconstruct(man)
+                    did = "aligned" if rd.alignment is not None else "left"
+                    a, n = rmse(ra), rmse(rn)
+                    print(f"{name:8} {seed:4d} {d:5.2f} {mag:6.4f} {true_px:7.3f} {rd.params['align_motion_px']:8.3f} "
+                          f"{did:>8} {a:7.4f} {n:7.4f} {n / a:6.3f}", flush=True)
 
 
 if __name__ == "__main__":

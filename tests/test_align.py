@@ -80,12 +80,13 @@ def true_maps(n, ref, shape, seed, mag=0.0025, max_drift=10.0):
     return m
 
 
-def drifting_stack(shape=(160, 160), n=9, *, surface="bumps", blur=0.8, noise=0.005, seed=0, pad=24):
+def drifting_stack(shape=(160, 160), n=9, *, surface="bumps", blur=0.8, noise=0.005, seed=0, pad=24,
+                   mag=0.0025, max_drift=10.0):
     """(drifted slices, the same slices without drift, true maps, true height, z)."""
     h, w = shape
     big, height, z = scatter_stack((h + 2 * pad, w + 2 * pad), n, surface=surface, blur=blur, seed=seed)
     ref = n // 2
-    maps = true_maps(n, ref, shape, seed + 10)
+    maps = true_maps(n, ref, shape, seed + 10, mag=mag, max_drift=max_drift)
     to_big = np.array([[1.0, 0.0, pad], [0.0, 1.0, pad]])
     drifted = np.empty((n, h, w), np.float32)
     for k in range(n):
@@ -113,6 +114,23 @@ def bumps():
 @pytest.fixture(scope="module")
 def bumps_aligned(bumps):
     return estimate_alignment(bumps[0])
+
+
+def test_align_if_moving_skips_a_still_stack_and_aligns_a_small_drift():
+    """The quick registration at 256 px reads a still stack as still (nothing resampled) and a
+    drift of 0.6 px as moving; the stack is then aligned at full accuracy."""
+    drifted, still, maps, _, _ = drifting_stack((320, 400), n=7, seed=2, mag=0.0, max_drift=0.6, pad=8)
+    a0, motion0 = al.align_if_moving(still)
+    assert a0 is None and motion0 <= al.STILL_PX, motion0
+    eye = np.eye(2, 3)
+    moving = max(corner_error(m, eye, (320, 400)) for m in maps)
+    a1, motion1 = al.align_if_moving(drifted)
+    assert a1 is not None and abs(motion1 - moving) <= 0.1, (motion1, moving)
+    assert max_corner_error(a1, maps) <= TOL_PX
+    assert a1.working_scale == 1.0  # the full alignment (max_size 512), not the probe
+    # always align when asked: the same maps as estimate_alignment
+    a2, _ = al.align_if_moving(still, still_px=None)
+    np.testing.assert_allclose(a2.matrices, estimate_alignment(still).matrices, atol=1e-9)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -63,9 +63,11 @@ def runs(sim):
         return float(np.sqrt(np.mean((np.asarray(r.depth, np.float64) - height)[covered] ** 2)) / dz)
 
     r_still = hdrsff.reconstruct(still, align=False)
-    r_still_aligned = hdrsff.reconstruct(still, align=True)
+    r_still_aligned = hdrsff.reconstruct(still, align=True, align_still_px=None)  # aligned whatever it finds
+    r_still_default = hdrsff.reconstruct(still)
     r_drift = hdrsff.reconstruct(drift, align=True)
     return {"still": rmse(r_still), "still_aligned": rmse(r_still_aligned), "drift": rmse(r_drift),
+            "still_default": r_still_default, "drift_params": r_drift.params,
             "still_alignment": r_still_aligned.alignment, "drift_alignment": r_drift.alignment, "rmse": rmse}
 
 
@@ -97,6 +99,18 @@ def test_reconstruct_registers_on_radiance(sim, runs):
 
 def test_aligning_a_still_stack_costs_at_most_2_percent(runs):
     assert runs["still_aligned"] <= 1.02 * runs["still"]
+
+
+def test_defaults_leave_a_still_stack_alone_and_align_a_drifting_one(sim, runs):
+    """At defaults the quick registration finds the still stack still (nothing resampled: the
+    depth is that of ``align=False``) or aligns it within the tolerance; the drifting one moves."""
+    name, _, _, truth, _, _ = sim
+    d = runs["still_default"]
+    assert d.params["align_motion_px"] <= (al.STILL_PX if d.alignment is None else 0.5), d.params
+    if d.alignment is None:
+        assert runs["rmse"](d) == pytest.approx(runs["still"], rel=1e-6)
+    moving = _max_corner_error(truth, np.repeat(np.eye(2, 3)[None], len(truth), 0), (H, W))
+    assert runs["drift_params"]["align"] and runs["drift_params"]["align_motion_px"] == pytest.approx(moving, abs=0.2)
 
 
 def test_depth_of_drifting_stack_within_10_percent(runs):

@@ -113,6 +113,8 @@ __all__ = [
     "AlignmentWarning",
     "MODELS",
     "estimate_alignment",
+    "align_if_moving",
+    "STILL_PX",
     "register_pair",
     "PairRegistrar",
     "warp_slice",
@@ -195,6 +197,13 @@ class Alignment:
     @property
     def n_slices(self) -> int:
         return int(self.matrices.shape[0])
+
+    @property
+    def motion_px(self) -> float:
+        """Largest displacement (pixels) of a corner of the reference grid over all slices: how
+        far the stack moves (:func:`corner_error` of every map against the identity)."""
+        eye = np.eye(2, 3)
+        return max((corner_error(m, eye, self.shape) for m in self.matrices), default=0.0)
 
     @classmethod
     def identity(cls, n_slices: int, shape, reference: int | None = None) -> "Alignment":
@@ -1189,6 +1198,57 @@ def estimate_alignment(
     return al
 
 
+STILL_PX = 0.2
+"""A stack whose maps move no corner of the reference grid by more than this many pixels is taken
+as registered (:func:`align_if_moving`)."""
+
+PROBE_SIZE = 256
+"""Working size (px, longer side) of the motion probe of :func:`align_if_moving`."""
+
+
+def align_if_moving(images, *, still_px: float | None = STILL_PX, probe_size: int = PROBE_SIZE,
+                    max_size: int = 512, **kwargs) -> tuple[Alignment | None, float]:
+    """Align a stack unless it does not move: a cheap registration first, the full one if needed.
+
+    The stack is registered at ``probe_size`` px (:func:`estimate_alignment`, about a quarter of
+    the work at 512 px); if no slice's map moves a corner of the reference grid by more than
+    ``still_px`` (:attr:`Alignment.motion_px`, in full-resolution pixels) the stack is taken as
+    registered and ``(None, motion)`` is returned, so that nothing is resampled; otherwise the
+    stack is registered at ``max_size`` and ``(alignment, motion)`` returned.
+
+    Why a tolerance of 0.2 px: on the simulator (512 x 384, 14 slices, HDR, seed 0, supersample 2)
+    leaving a drift of 0.25 px at the extreme slices uncorrected changes the depth RMSE by
+    -0.1 % (screw) and +1.7 % (dome), 0.5 px by +0.9 % / +9.4 %, 1 px by +10 % / +30 %
+    (``benchmarks/align_accuracy.py --still``); the probe reads 0.11 px on the still 1024 x 768
+    screw of ``benchmarks/bench_hdr.py`` (0.08 px at 512), and resampling that still stack
+    onto its own grid costs 3 % of depth RMSE and about a third of the run time.
+
+    Parameters
+    ----------
+    images, kwargs
+        As :func:`estimate_alignment` (``linear=`` the radiance for HDR input).
+    still_px : float or None
+        Motion tolerance in pixels of the full-resolution grid; None: always align at
+        ``max_size``.
+    probe_size, max_size : int
+        Working sizes of the probe and of the alignment.
+    """
+    first = np.asarray(images[0])
+    longer = max(first.shape[:2])
+    if still_px is None or probe_size >= min(longer, max_size):
+        al = estimate_alignment(images, max_size=max_size, **kwargs)
+        motion = al.motion_px
+        return (None if still_px is not None and motion <= still_px else al), motion
+    with warnings.catch_warnings():  # the probe's fallbacks are reported by the full alignment, if any
+        warnings.simplefilter("ignore", AlignmentWarning)
+        probe = estimate_alignment(images, max_size=probe_size, **kwargs)
+    motion = probe.motion_px
+    if motion <= still_px and not probe.notes:
+        return None, motion
+    al = estimate_alignment(images, max_size=max_size, **kwargs)
+    return al, al.motion_px
+
+
 class PairRegistrar:
     """Chained registration of slices that arrive one at a time (:mod:`hdrsff.stream`).
 
@@ -1313,17 +1373,28 @@ def coverage_mask(matrices, shape, source_shape=None) -> np.ndarray:
     """
     h, w = (int(v) for v in shape)
     sh, sw = (h, w) if source_shape is None else (int(v) for v in source_shape)
-    x = np.arange(w, dtype=np.float64)[None, :]
-    y = np.arange(h, dtype=np.float64)[:, None]
+    # each constraint lo <= a x + (b y + c) <= hi is, along row y, an interval of x: intersect the
+    # intervals of every slice row by row, then compare the columns once
+    y = np.arange(h, dtype=np.float64)
     tol = 1e-6
-    out = np.ones((h, w), bool)
+    x_lo, x_hi = np.zeros(h), np.full(h, w - 1.0)
+    empty = np.zeros(h, bool)
     for m in np.asarray(matrices, np.float64).reshape(-1, 2, 3):
         if (h, w) == (sh, sw) and np.array_equal(m, np.eye(2, 3)):
             continue  # the identity covers every pixel
         for row, hi in ((m[0], sw - 1), (m[1], sh - 1)):
-            # u = a x + b y + c, separable: the row term (H, 1) plus the column term (1, W)
-            u = (row[0] * x).astype(np.float64) + (row[1] * y + row[2])
-            out &= (u >= -tol) & (u <= hi + tol)
+            a, c = row[0], row[1] * y + row[2]
+            if a == 0:
+                empty |= (c < -tol) | (c > hi + tol)
+                continue
+            x0, x1 = (-tol - c) / a, (hi + tol - c) / a
+            if a < 0:
+                x0, x1 = x1, x0
+            np.maximum(x_lo, x0, out=x_lo)
+            np.minimum(x_hi, x1, out=x_hi)
+    x = np.arange(w, dtype=np.float64)[None, :]
+    out = (x >= x_lo[:, None]) & (x <= x_hi[:, None])
+    out[empty] = False
     return out
 
 

@@ -318,6 +318,7 @@ def reconstruct(
     tonemap: str = DEFAULT_TONEMAP,
     align: bool = True,
     align_model: str = "similarity",
+    align_still_px: float | None = 0.2,
     segment: bool = True,
     grabcut: bool = False,
     response: "Response | str | Path | None" = None,
@@ -363,6 +364,11 @@ def reconstruct(
         RMSE by <= 1 % (simulator, ``tests/test_align_sim.py``).
     align_model : {"similarity", "translation", "scale", "euclidean", "affine"}
         Motion model of the alignment.
+    align_still_px : float or None
+        A stack that a quick registration (at 256 px) finds moving by no more than this many
+        pixels at any corner is taken as registered and not resampled
+        (:func:`hdrsff.align.align_if_moving`; the measured motion is in ``params``).
+        ``None``: always align.
     segment : bool
         Segment the specimen from the background (:func:`hdrsff.segment.segment_specimen`: focus
         texture, the support plane and intensity cues); the mask excludes the background from the
@@ -411,25 +417,32 @@ def reconstruct(
     if isinstance(response, (str, Path)):
         response = Response.from_csv(response)
     register = None
+    motion = {}
     if align and P > 1:
-        from .align import MODELS, estimate_alignment
+        from .align import MODELS, align_if_moving
 
         if align_model not in MODELS:
             raise HdrsffError(f"unknown alignment model {align_model!r}; choose one of {', '.join(MODELS)}")
+        if align_still_px is not None and not align_still_px >= 0:
+            raise HdrsffError(f"--align-still-px must be >= 0, got {align_still_px}")
 
-        def register(radiance):
+        def register(images, **kw):
+            al, motion["px"] = align_if_moving(images, still_px=align_still_px, model=align_model,
+                                               reference=stack.reference_index, **kw)
+            return al
+
+        def register_radiance(radiance):
             # on linear light: defocus blurs light, and a blurred highlight is not the display
             # encoding of the sharp one blurred (hdrsff.align)
-            return estimate_alignment(radiance, model=align_model, reference=stack.reference_index,
-                                      linear=radiance, brightness=False)
+            return register(radiance, linear=radiance, brightness=False)
 
     fs = load_focus_stack(stack, tonemap=tonemap, response=response, response_method=response_method,
-                          progress=progress, timer=timer, register=register)
+                          progress=progress, timer=timer, register=register_radiance if register else None)
     grey, colour, hdr = fs.grey, fs.colour, fs.hdr
     alignment = hdr.alignment if hdr is not None else None
     if align and P > 1 and hdr is None:
         with timer("align"):
-            alignment = estimate_alignment(grey, model=align_model, reference=stack.reference_index)
+            alignment = register(grey)
     with timer("focus"):
         # focus is measured on every slice's own grid, then the volume is registered
         # (hdrsff.align.warp_volume: resampling the images would blur them by their sub-pixel phase)
@@ -502,6 +515,8 @@ def reconstruct(
         "grabcut": bool(grabcut),
         "align": alignment is not None,
         "align_model": align_model if alignment is not None else None,
+        "align_motion_px": None if "px" not in motion else round(float(motion["px"]), 4),
+        "align_still_px": align_still_px if align and P > 1 else None,
         "hdr": hdr is not None,
         "reference_slice": int(stack.reference_index),
     }

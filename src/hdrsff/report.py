@@ -52,6 +52,7 @@ bounding box in ``data-bbox``) once plotly has drawn it, which lets a headless b
 from __future__ import annotations
 
 import base64
+import contextvars
 import datetime as _dt
 import html
 import json
@@ -239,17 +240,63 @@ def _shrink(img: np.ndarray, max_side: int) -> np.ndarray:
     return cv2.resize(img, size, interpolation=cv2.INTER_AREA)
 
 
+def _encode_png(a: np.ndarray) -> str:
+    import cv2
+
+    # fast: the page is large anyway (run-length strategy: ~15 % faster and smaller than the default here)
+    ok, buf = cv2.imencode(".png", a, [cv2.IMWRITE_PNG_COMPRESSION, 1,
+                                       cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE])
+    if not ok:
+        raise HdrsffError("report: cannot encode a picture as PNG")
+    return "data:image/png;base64," + base64.b64encode(buf.tobytes()).decode("ascii")
+
+
+_PENDING: "contextvars.ContextVar[list | None]" = contextvars.ContextVar("hdrsff_report_png", default=None)
+
+
 def _png_uri(img: np.ndarray) -> str:
-    """``data:image/png;base64,...`` of a uint8 grey or RGB image."""
+    """``data:image/png;base64,...`` of a uint8 grey or RGB image.
+
+    While :func:`_encoded` collects, the picture is encoded on a thread (OpenCV releases the
+    GIL) and a placeholder returned, replaced by the data URI when the page is complete."""
     import cv2
 
     a = np.ascontiguousarray(img)
     if a.ndim == 3:
         a = cv2.cvtColor(a, cv2.COLOR_RGB2BGR)
-    ok, buf = cv2.imencode(".png", a, [cv2.IMWRITE_PNG_COMPRESSION, 1])  # fast: the page is large anyway
-    if not ok:
-        raise HdrsffError("report: cannot encode a picture as PNG")
-    return "data:image/png;base64," + base64.b64encode(buf.tobytes()).decode("ascii")
+    pending = _PENDING.get()
+    if pending is None:
+        return _encode_png(a)
+    pool, jobs = pending
+    token = f"\x00png{len(jobs)}\x00"
+    jobs.append((token, pool.submit(_encode_png, a)))
+    return token
+
+
+def _encoded(render, *args) -> str:
+    """``render(*args)`` with its pictures encoded in parallel (:func:`_png_uri`)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from ._threads import workers
+
+    with ThreadPoolExecutor(workers()) as pool:
+        jobs: list = []
+        reset = _PENDING.set((pool, jobs))
+        try:
+            page = render(*args)
+        finally:
+            _PENDING.reset(reset)
+        if not jobs:
+            return page
+        if page.count("\x00") != 2 * len(jobs):  # a NUL of the caller's text (a title): replace one by one
+            for token, fut in jobs:
+                page = page.replace(token, fut.result(), 1)
+            return page
+        uri = {token.strip("\x00"): fut.result() for token, fut in jobs}
+        pieces = page.split("\x00")  # one pass over the page: odd pieces are the placeholders' names
+        for i in range(1, len(pieces), 2):
+            pieces[i] = uri[pieces[i]]
+    return "".join(pieces)
 
 
 def _fmt(x, digits: int = 4) -> str:
@@ -340,10 +387,19 @@ def _picture(img_u8, pid, caption_html, overlay_svg="", cbar_svg="", alt="") -> 
     )
 
 
-def _plot_block(pid: str, fig, height: int) -> str:
-    import plotly.io as pio
+def _json_safe(obj):
+    """Non-finite floats as null (JSON has no NaN; plotly.js reads null as a gap)."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_safe(v) for v in obj]
+    return obj
 
-    payload = pio.to_json(fig, validate=False, pretty=False).replace("</", "<\\/")
+
+def _plot_block(pid: str, fig, height: int) -> str:
+    payload = json.dumps(_json_safe(fig), separators=(",", ":"), allow_nan=False).replace("</", "<\\/")
     return (
         f'<div id="{pid}" class="plot" style="height:{height}px"></div>'
         f'<script type="application/json" data-plot="{pid}">{payload}</script>'
@@ -463,9 +519,47 @@ def _header_facts(minmax, shape, z_um, summary, mask, reliable_frac, version) ->
     return '<div class="facts">' + "".join(facts) + "</div>"
 
 
+_SHORT = {"float32": "f4", "float64": "f8", "uint8": "u1", "int8": "i1", "uint16": "u2", "int16": "i2",
+          "uint32": "u4", "int32": "i4"}
+
+
+def _typed(a) -> dict:
+    """A NumPy array as a plotly.js typed array (``{dtype, bdata, shape}``, base64 of the raw
+    little-endian bytes): what plotly.py writes for array data, without building graph objects."""
+    a = np.ascontiguousarray(a)
+    if a.dtype.str[0] == ">":
+        a = a.astype(a.dtype.newbyteorder("<"))
+    out = {"dtype": _SHORT[a.dtype.name], "bdata": base64.b64encode(a.tobytes()).decode("ascii")}
+    if a.ndim > 1:
+        out["shape"] = ", ".join(str(n) for n in a.shape)
+    return out
+
+
+_TEMPLATE: dict = {}
+
+
+def _template() -> dict:
+    """plotly's "plotly_white" template as a plain dict (read from plotly's package data; the
+    figures below are plain dicts handed to plotly.js, so plotly.py's template names do not apply)."""
+    if not _TEMPLATE:
+        import json
+        import os
+
+        import plotly
+
+        path = os.path.join(os.path.dirname(plotly.__file__), "package_data", "templates", "plotly_white.json")
+        try:
+            with open(path, encoding="utf-8") as f:
+                _TEMPLATE.update(json.load(f))
+        except OSError:  # another layout of the package: ask plotly.io
+            import plotly.io as pio
+
+            _TEMPLATE.update(pio.templates["plotly_white"].to_plotly_json())
+    return _TEMPLATE
+
+
 def _surface_figure(depth, grey, mask, s, pixel_size_um, zlim, z_exaggeration):
     import cv2
-    import plotly.graph_objects as go
 
     H, W = depth.shape
     o = s // 2
@@ -486,35 +580,41 @@ def _surface_figure(depth, grey, mask, s, pixel_size_um, zlim, z_exaggeration):
     e = float(z_exaggeration) if z_exaggeration is not None else auto_z_exaggeration(max(lx, ly), relief)
     m = max(lx, ly)
     az = max(e * relief / m, 0.02)
-    fig = go.Figure(go.Surface(
-        x=x, y=y, z=z, surfacecolor=tex, cmin=0, cmax=255, colorscale="gray", showscale=False,
-        lighting=dict(ambient=0.8, diffuse=0.45, specular=0.05, roughness=0.9, fresnel=0.1),
-        lightposition=dict(x=-5e4, y=-5e4, z=1e5),
-        hovertemplate="x %{x:.1f} µm<br>y %{y:.1f} µm<br>z %{z:.3f} µm<extra></extra>",
-        name="surface",
-    ))
-    fig.update_layout(
-        template="plotly_white", margin=dict(l=0, r=0, t=36, b=0),
-        title=dict(text=f"vertical exaggeration ×{e:g}, stride {s} px "
-                        f"({len(cols)} × {len(rows)} vertices)", x=0.02, font=dict(size=13)),
-        scene=dict(
-            xaxis=dict(title=dict(text="x (µm)")),
-            yaxis=dict(title=dict(text="y (µm)"), autorange="reversed"),
-            zaxis=dict(title=dict(text="z (µm)"), nticks=6),
-            aspectmode="manual", aspectratio=dict(x=lx / m, y=ly / m, z=az),
-            camera=dict(eye=dict(x=0.8, y=-0.95, z=0.68)),
+    fig = {
+        "data": [dict(
+            type="surface", x=_typed(x), y=_typed(y), z=_typed(z), surfacecolor=_typed(tex), cmin=0, cmax=255,
+            colorscale=[[0.0, "rgb(0,0,0)"], [1.0, "rgb(255,255,255)"]], showscale=False,
+            lighting=dict(ambient=0.8, diffuse=0.45, specular=0.05, roughness=0.9, fresnel=0.1),
+            lightposition=dict(x=-5e4, y=-5e4, z=1e5),
+            hovertemplate="x %{x:.1f} µm<br>y %{y:.1f} µm<br>z %{z:.3f} µm<extra></extra>",
+            name="surface",
+        )],
+        "layout": dict(
+            template=_template(), margin=dict(l=0, r=0, t=36, b=0),
+            title=dict(text=f"vertical exaggeration ×{e:g}, stride {s} px "
+                            f"({len(cols)} × {len(rows)} vertices)", x=0.02, font=dict(size=13)),
+            scene=dict(
+                xaxis=dict(title=dict(text="x (µm)")),
+                yaxis=dict(title=dict(text="y (µm)"), autorange="reversed"),
+                zaxis=dict(title=dict(text="z (µm)"), nticks=6),
+                aspectmode="manual", aspectratio=dict(x=lx / m, y=ly / m, z=az),
+                camera=dict(eye=dict(x=0.8, y=-0.95, z=0.68)),
+            ),
         ),
-    )
+    }
     info = dict(stride=s, exaggeration=e, n_x=len(cols), n_y=len(rows), relief=relief)
     return fig, info
 
 
-def _profile_figure(depth, mask, pixel_size_um):
-    import plotly.graph_objects as go
+def _line_layout(**axes) -> dict:
+    return dict(template=_template(), margin=dict(l=60, r=16, t=20, b=46),
+                legend=dict(orientation="h", y=1.08, x=0), **axes)
 
+
+def _profile_figure(depth, mask, pixel_size_um):
     H, W = depth.shape
     r, c = H // 2, W // 2
-    fig = go.Figure()
+    data = []
     for name, prof, inside, colour in (
         (f"row {r} (along x)", depth[r, :], None if mask is None else mask[r, :], "#1f77b4"),
         (f"column {c} (along y)", depth[:, c], None if mask is None else mask[:, c], "#ff7f0e"),
@@ -522,40 +622,30 @@ def _profile_figure(depth, mask, pixel_size_um):
         pos = (np.arange(prof.size) * pixel_size_um).astype(np.float32)
         p = prof.astype(np.float32)
         if inside is not None and not inside.all():
-            fig.add_trace(go.Scatter(x=pos, y=p, mode="lines", name=f"{name}, background",
-                                     line=dict(color=colour, width=1, dash="dot"), opacity=0.45))
+            data.append(dict(type="scatter", x=_typed(pos), y=_typed(p), mode="lines", name=f"{name}, background",
+                             line=dict(color=colour, width=1, dash="dot"), opacity=0.45))
             p = np.where(inside, p, np.float32(np.nan))
-        fig.add_trace(go.Scatter(x=pos, y=p, mode="lines", name=name, line=dict(color=colour, width=2),
-                                 connectgaps=False))
-    fig.update_layout(
-        template="plotly_white", margin=dict(l=60, r=16, t=20, b=46),
-        xaxis=dict(title=dict(text="position along the line (µm)")),
-        yaxis=dict(title=dict(text="depth z (µm)")),
-        legend=dict(orientation="h", y=1.08, x=0),
-    )
+        data.append(dict(type="scatter", x=_typed(pos), y=_typed(p), mode="lines", name=name,
+                         line=dict(color=colour, width=2), connectgaps=False))
+    fig = {"data": data, "layout": _line_layout(xaxis=dict(title=dict(text="position along the line (µm)")),
+                                                yaxis=dict(title=dict(text="depth z (µm)")))}
     return fig, (r, c)
 
 
 def _response_figure(log_exposure):
-    import plotly.graph_objects as go
-
     g2 = np.asarray(log_exposure, np.float64) / math.log(2.0)
     if g2.ndim == 1:
         g2 = g2[:, None]
-    fig = go.Figure()
     v = np.arange(g2.shape[0], dtype=np.int32)
+    data = []
     for ch in range(g2.shape[1]):
         name = "grey" if g2.shape[1] == 1 else _CHANNEL_NAMES[ch]
         colour = "#222222" if g2.shape[1] == 1 else _CHANNEL_COLOURS[ch]
-        fig.add_trace(go.Scatter(x=v, y=g2[:, ch].astype(np.float32), mode="lines", name=name,
-                                 line=dict(color=colour, width=2)))
-    fig.update_layout(
-        template="plotly_white", margin=dict(l=60, r=16, t=20, b=46),
-        xaxis=dict(title=dict(text="pixel value z"), range=[0, g2.shape[0] - 1]),
-        yaxis=dict(title=dict(text="log2 relative exposure g(z)/ln 2")),
-        legend=dict(orientation="h", y=1.08, x=0),
-    )
-    return fig
+        data.append(dict(type="scatter", x=_typed(v), y=_typed(g2[:, ch].astype(np.float32)), mode="lines",
+                         name=name, line=dict(color=colour, width=2)))
+    return {"data": data,
+            "layout": _line_layout(xaxis=dict(title=dict(text="pixel value z"), range=[0, g2.shape[0] - 1]),
+                                   yaxis=dict(title=dict(text="log2 relative exposure g(z)/ln 2")))}
 
 
 def _table(rows, head, cls="") -> str:
@@ -630,8 +720,8 @@ def report_html(*, depth_um, all_in_focus, reliability=None, mask=None, z_um=Non
     del fin
     max_side, n_surf = _MAX_IMAGE_SIDE, int(max_surface_points)
     while True:
-        page = _render(depth, aif, rel, msk, z_um, params, timings, summary, response, bracket, exposures_s,
-                       title, float(pixel_size_um), n_surf, z_exaggeration, max_side, ctx)
+        page = _encoded(_render, depth, aif, rel, msk, z_um, params, timings, summary, response, bracket,
+                        exposures_s, title, float(pixel_size_um), n_surf, z_exaggeration, max_side, ctx)
         if len(page.encode("utf-8")) <= max_bytes or (max_side <= 160 and n_surf <= 2000):
             return page
         max_side, n_surf = max(160, int(max_side * 0.7)), max(2000, int(n_surf * 0.7))

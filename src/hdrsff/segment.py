@@ -52,7 +52,6 @@ from dataclasses import asdict, dataclass
 
 import cv2
 import numpy as np
-from scipy import ndimage
 
 __all__ = [
     "METHODS",
@@ -283,6 +282,8 @@ def _median(img: np.ndarray, k: int) -> np.ndarray:
         return img
     if img.dtype == np.uint8 or (k <= 5 and img.dtype == np.float32):
         return cv2.medianBlur(img, k)
+    from scipy import ndimage  # only for float medians wider than 5 px (cv2.medianBlur's limit)
+
     return ndimage.median_filter(img, size=k, mode="nearest")
 
 
@@ -555,18 +556,20 @@ def fill_holes_without_evidence(mask, evidence=None, max_evidence: float = 0.5, 
     fills every hole.
     """
     m = np.asarray(mask, bool)
-    filled = ndimage.binary_fill_holes(m)
+    # the 4-connected components of ~mask (OpenCV; label 0 is the mask itself), and which touch the border
+    n, lab = cv2.connectedComponents((~m).astype(np.uint8), connectivity=4, ltype=cv2.CV_32S)
+    hole = np.ones(n, bool)
+    hole[0] = False
+    for edge in (lab[0], lab[-1], lab[:, 0], lab[:, -1]):
+        hole[edge] = False
     if evidence is None:
-        return filled
-    holes = filled & ~m
-    if not holes.any():
+        return m | hole[lab]
+    if not hole.any():
         return m.copy()
-    lab, n = ndimage.label(holes)
     ev = np.asarray(evidence, bool)
-    area = np.bincount(lab.ravel(), minlength=n + 1).astype(np.float64)
-    known = np.bincount(lab.ravel(), weights=ev.ravel().astype(np.float64), minlength=n + 1)
-    fill = (known <= max_evidence * np.maximum(area, 1.0)) | (area < min_area)
-    fill[0] = False
+    area = np.bincount(lab.ravel(), minlength=n).astype(np.float64)
+    known = np.bincount(lab.ravel(), weights=ev.ravel().astype(np.float64), minlength=n)
+    fill = hole & ((known <= max_evidence * np.maximum(area, 1.0)) | (area < min_area))
     return m | fill[lab]
 
 

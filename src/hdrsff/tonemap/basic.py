@@ -17,6 +17,8 @@ radiance, normalised to [0, 1] with stack-global robust percentiles.
 """
 from __future__ import annotations
 
+import math
+
 import cv2
 import numpy as np
 
@@ -229,13 +231,50 @@ def masked_values(stack: np.ndarray, mask: np.ndarray | None) -> np.ndarray:
     return stack[mask]
 
 
+def quantiles(values, qs, *, sample: int = 64) -> np.ndarray:
+    """``np.quantile(values, qs)`` (linear interpolation, float64), bit for bit, in a few passes.
+
+    A whole stack holds ~10^7 values, and a full ``np.partition`` of them costs ~0.1 s per call.
+    Here the two order statistics of each quantile are bracketed from a sorted random sample
+    (``n / sample`` values drawn at random; the bracket is 6 binomial standard deviations wide), counted
+    below the bracket, and selected from the values inside it; interpolated as numpy does.  If a
+    bracket misses (it cannot for finite values but for a pathological order) -- or for NaN, or
+    a small input -- it is ``np.quantile`` itself.
+    """
+    v = np.ravel(np.asarray(values))
+    q = np.asarray(qs, dtype=np.float64)
+    n = v.size
+    if n < 64 * sample or q.ndim != 1 or math.isnan(float(v.sum(dtype=np.float64))):
+        return np.quantile(v, q).astype(np.float64)
+    # a random sample (fixed seed): a strided one aliases with the image rows
+    sub = np.sort(v[np.random.default_rng(12345).integers(0, n, n // sample)])
+    m = sub.size
+    out = np.empty(q.size, np.float64)
+    for i, qi in enumerate(q):
+        h = (n - 1) * float(qi)
+        k = int(math.floor(h))
+        k1 = min(k + 1, n - 1)
+        pos = float(qi) * (m - 1)
+        margin = 6.0 * math.sqrt(max(m * float(qi) * (1.0 - float(qi)), 1.0)) + 2.0
+        a = sub[max(int(pos - margin), 0)]
+        b = sub[min(int(math.ceil(pos + margin)), m - 1)]
+        below = int(np.count_nonzero(v < a))
+        inside = v[(v >= a) & (v <= b)]
+        if not (below <= k and k1 < below + inside.size):
+            return np.quantile(v, q).astype(np.float64)
+        part = np.partition(inside, [k - below, k1 - below])
+        pair = np.array([part[k - below], part[k1 - below]], dtype=v.dtype)
+        out[i] = np.quantile(pair, np.array([h - k]))[0]  # numpy's own interpolation between the two
+    return out
+
+
 def stack_quantiles(stack: np.ndarray, qs, mask: np.ndarray | None = None) -> np.ndarray:
     """Quantiles (fractions in [0, 1]) of a stack over all slices (and over ``mask``), float64.
 
-    Linear interpolation between order statistics (numpy's default), computed in float64.
+    Linear interpolation between order statistics (numpy's default, :func:`quantiles`).
     """
     v = masked_values(np.asarray(stack), mask)
-    return np.quantile(v, np.asarray(qs, dtype=np.float64)).astype(np.float64)
+    return quantiles(v, qs)
 
 
 def relative_epsilon(lum: np.ndarray, rel: float = 1e-6, quantile: float = 0.999) -> float:
@@ -244,7 +283,7 @@ def relative_epsilon(lum: np.ndarray, rel: float = 1e-6, quantile: float = 0.999
     Falls back to the smallest normal float32 when the stack is black, so that ``log10(L + eps)``
     stays finite.
     """
-    p = float(np.quantile(np.asarray(lum).reshape(-1), quantile)) if np.size(lum) else 0.0
+    p = float(quantiles(np.asarray(lum).reshape(-1), [quantile])[0]) if np.size(lum) else 0.0
     eps = rel * p
     return eps if eps > 0 else float(np.finfo(np.float32).tiny)
 

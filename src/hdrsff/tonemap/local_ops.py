@@ -36,7 +36,6 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy import ndimage as ndi
 
 from ._ht import log_mean, max_quart
 from ._ht import reinhard_alpha as _reinhard_alpha
@@ -173,6 +172,8 @@ def bilateral_filter(img, sigma_s: float, sigma_r: float, *, edge=None, oversamp
     tent_s = 1.0 / 3.0 if ss > 1.0 else 0.0
     sig = (math.sqrt(max(bs * bs - tent_s, 0.25)), math.sqrt(max(bs * bs - tent_s, 0.25)),
            math.sqrt(max(br * br - 1.0 / 3.0, 0.25)))
+    from scipy import ndimage as ndi  # imported here: the default pipeline does not need scipy
+
     wgrid = ndi.gaussian_filter(wgrid, sig, mode="constant", truncate=truncate)
     vgrid = ndi.gaussian_filter(vgrid, sig, mode="constant", truncate=truncate)
 
