@@ -32,7 +32,7 @@ with the hat weight of ``response.hat_weights``) for comparison.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -63,7 +63,14 @@ class MergeResult:
     radiance: np.ndarray
     saturated: np.ndarray
     underexposed: np.ndarray
-    weight: np.ndarray
+    _weight: object = field(repr=False, default=None)  # the array, or a function that computes it
+
+    @property
+    def weight(self) -> np.ndarray:
+        # computed on first use: the pipeline does not need it, and it costs a fifth of the merge
+        if callable(self._weight):
+            self._weight = self._weight()
+        return self._weight
 
 
 def _check_frames(frames, exposures_s, bit_depth):
@@ -188,14 +195,17 @@ def merge_bracket(frames, exposures_s, response: Response | None = None, *, bit_
     underexposed = under_c.all(axis=-1)
 
     if var_e is None:  # hat merge: report the sum of hat weights (normalised to 1 per ideal exposure)
-        conf = wsum.mean(axis=-1).astype(np.float32)
-    else:
-        e_mean = e.mean(axis=-1, dtype=np.float64)
-        v_mean = np.where(np.isfinite(var_e), var_e, np.inf).sum(axis=-1) / (c * c)
-        conf = np.where(np.isfinite(v_mean) & (v_mean > 0), e_mean ** 2 / np.where(v_mean > 0, v_mean, 1), 0)
-        conf = conf.astype(np.float32)
+        def confidence(wsum=wsum):
+            return wsum.mean(axis=-1).astype(np.float32)
+    else:  # computed when asked for (only the radiance's own arrays are kept for it)
+        def confidence(e=e, var_e=var_e, c=c):
+            e_mean = e.mean(axis=-1, dtype=np.float64)
+            v_mean = np.where(np.isfinite(var_e), var_e, np.inf).sum(axis=-1) / (c * c)
+            conf = np.where(np.isfinite(v_mean) & (v_mean > 0), e_mean ** 2 / np.where(v_mean > 0, v_mean, 1), 0)
+            return conf.astype(np.float32)
+
     rad = e if c > 1 else e[..., 0]
-    return MergeResult(np.ascontiguousarray(rad, dtype=np.float32), saturated, underexposed, conf)
+    return MergeResult(np.ascontiguousarray(rad, dtype=np.float32), saturated, underexposed, confidence)
 
 
 def _table(values: np.ndarray, plane: np.ndarray) -> np.ndarray:
@@ -232,6 +242,7 @@ class _QVarTable:
         grid = np.exp(self.a + np.arange(self.N) / self.s)
         self.table = np.interp(grid, x, q).astype(np.float32)
         self.low = np.float32(np.interp(0.0, x, q))  # X <= 0: np.interp's left value
+        self._row = None
 
     def base(self, e0: np.ndarray) -> np.ndarray:
         """Fractional table position of ``E0`` (per pixel), float32; -inf where ``E0 <= 0``."""
@@ -242,11 +253,22 @@ class _QVarTable:
         return u
 
     def at(self, base: np.ndarray, t: float) -> np.ndarray:
-        """``qvar(E0 t)``."""
+        """``qvar(E0 t)``: the nearest table entry, positions clamped to the table.
+
+        A 1-D ``cv2.remap`` (nearest, replicated border: the clamp), which is the gather
+        ``table[rint(clip(base + off))]`` in one multithreaded pass."""
+        import cv2
+
         off = np.float32(np.log(t) * self.s)
         idx = base + off
-        np.clip(idx, 0, self.N - 1, out=idx)
-        return np.take(self.table, np.rint(idx).astype(np.int32))
+        if idx.ndim != 2 or max(idx.shape) >= 32767:  # remap's coordinate limits: the plain gather
+            np.clip(idx, 0, self.N - 1, out=idx)
+            return np.take(self.table, np.rint(idx).astype(np.int32))
+        np.nan_to_num(idx, copy=False, nan=-1.0, neginf=-1.0)  # E0 <= 0: the first entry, as the clip gives
+        if self._row is None:
+            self._row = self.table[None, :].copy()
+        zero = np.zeros_like(idx)
+        return cv2.remap(self._row, idx, zero, cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE)
 
 
 def _merge_noise_channel(planes, t, lut_c, valid_t, k: float, read_noise: float, qv):

@@ -625,15 +625,14 @@ def write_outputs(rec: Reconstruction, out_dir, *, save_radiance: bool = False,
     }
     bits = 16 if (rec.params.get("hdr") or np.dtype(rec.stack.dtype).itemsize > 1) else 8
     try:
+        from concurrent.futures import ThreadPoolExecutor
+
+        from ._threads import workers
         from .surface import write_height_tiff
 
-        write_height_tiff(paths["depth"], rec.depth, pixel_size_um)  # float32 um, carries the pixel size
-        hio.write_tiff(paths["reliability"], rec.reliability, description="hdrsff reliability (dB)")
-        hio.write_png(paths["mask"], np.where(rec.mask, 255, 0).astype(np.uint8))
-        hio.write_png(paths["all_in_focus"], _to_uint(rec.all_in_focus, bits))
-        paths.update(_write_hdr_extras(rec, out, save_radiance, save_tonemapped))
         rec.params["pixel_size_um"] = float(pixel_size_um)
-        if mesh:
+
+        def write_mesh_file():
             from .surface import mesh_arrays, write_mesh, write_ply
 
             t1 = time.perf_counter()
@@ -641,14 +640,31 @@ def write_outputs(rec: Reconstruction, out_dir, *, save_radiance: bool = False,
                             decimate=max_faces)
             target = out / f"surface.{mesh_format}"
             if mesh_format == "ply":  # NumPy writer: no trimesh import on the default path
-                paths["surface"] = write_ply(target, m)
+                done = write_ply(target, m)
             else:
-                paths["surface"] = write_mesh(m.to_trimesh(), target, format=mesh_format)
+                done = write_mesh(m.to_trimesh(), target, format=mesh_format)
             rec.timings["mesh"] = time.perf_counter() - t1
-        if x3p:
+            return {"surface": done}
+
+        def write_x3p_file():
             from .surface import write_x3p
 
-            paths["x3p"] = write_x3p(out / "surface.x3p", rec.depth, pixel_size_um=pixel_size_um, mask=rec.mask)
+            return {"x3p": write_x3p(out / "surface.x3p", rec.depth, pixel_size_um=pixel_size_um, mask=rec.mask)}
+
+        # the files are independent, and their encoders (zlib, PNG, NumPy) release the GIL: write them at once
+        jobs = [
+            lambda: write_height_tiff(paths["depth"], rec.depth, pixel_size_um),  # float32 um, with the pixel size
+            lambda: hio.write_tiff(paths["reliability"], rec.reliability, description="hdrsff reliability (dB)"),
+            lambda: hio.write_png(paths["mask"], np.where(rec.mask, 255, 0).astype(np.uint8)),
+            lambda: hio.write_png(paths["all_in_focus"], _to_uint(rec.all_in_focus, bits)),
+            lambda: _write_hdr_extras(rec, out, save_radiance, save_tonemapped),
+        ] + ([write_mesh_file] if mesh else []) + ([write_x3p_file] if x3p else [])
+        with ThreadPoolExecutor(workers()) as ex:
+            futures = [ex.submit(job) for job in jobs]
+            for fut in futures:
+                got = fut.result()
+                if isinstance(got, dict):
+                    paths.update(got)
         rec.timings["write"] = time.perf_counter() - t0
         summary = rec.summary()
         summary["outputs"] = {k: p.name for k, p in paths.items()}
