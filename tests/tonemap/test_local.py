@@ -344,6 +344,24 @@ def test_colour_ratios_and_luminance():
     np.testing.assert_allclose((lin[..., 0] / lin[..., 1])[ok], (rgb[..., 0] / rgb[..., 1])[ok], rtol=2e-4)
 
 
+@pytest.mark.parametrize("colour", [False, True])
+def test_local_outputs_equal_the_display_and_focus_operators(colour):
+    """The pipeline's single FS-LTMO run (``local_outputs``: display and focus images from one
+    decomposition, each computed from ``l' = log10 Y``) gives what ``tonemap_stack(.., "local")``
+    and ``sff_stack`` give separately, to float32 rounding."""
+    st, _ = blur_only_stack(p=7, shape=(120, 150), decades=5.0)
+    rad = st
+    if colour:
+        tint = np.array([1.3, 1.0, 0.6], np.float32)
+        rad = st[..., None] * tint * (1.0 + 0.2 * np.sin(np.arange(150) / 9.0))[None, None, :, None].astype(np.float32)
+    display, focus = loc.local_outputs(rad)
+    np.testing.assert_allclose(focus, loc.sff_stack(rad), rtol=0, atol=2e-6)
+    np.testing.assert_allclose(display, tonemap_stack(rad, "local"), rtol=0, atol=2e-6)
+    assert display.dtype == focus.dtype == np.float32 and display.shape == rad.shape
+    black_d, black_f = loc.local_outputs(np.zeros_like(rad))
+    assert not black_d.any() and not black_f.any()
+
+
 def test_parameter_validation():
     st = np.ones((3, 16, 16), np.float32)
     with pytest.raises(ValueError):

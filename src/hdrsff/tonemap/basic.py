@@ -136,6 +136,23 @@ def _window_mean(f: np.ndarray, ksize: int, count: np.ndarray) -> np.ndarray:
     return cv2.blur(f, (ksize, ksize), borderType=cv2.BORDER_CONSTANT) / count
 
 
+_COUNTS: dict = {}
+
+
+def _window_count(shape, ksize: int) -> np.ndarray:
+    """``blur(ones)`` with a zero border: the in-image pixel count of every window / ksize^2
+    (cached per shape: every slice of a stack uses the same one; read-only)."""
+    key = (tuple(shape), int(ksize))
+    c = _COUNTS.get(key)
+    if c is None:
+        c = cv2.blur(np.ones(shape, np.float32), (ksize, ksize), borderType=cv2.BORDER_CONSTANT)
+        c.flags.writeable = False
+        if len(_COUNTS) > 8:
+            _COUNTS.clear()
+        _COUNTS[key] = c
+    return c
+
+
 def guided_filter(guide, src=None, radius: int = 8, eps: float = 0.01) -> np.ndarray:
     """Box-filter guided filter of He, Sun & Tang (2010), grey guide, float32.
 
@@ -182,7 +199,7 @@ def guided_filter(guide, src=None, radius: int = 8, eps: float = 0.01) -> np.nda
     if r == 0 or guide.size == 0:
         return p.copy()
     k = 2 * r + 1
-    count = cv2.blur(np.ones(guide.shape, np.float32), (k, k), borderType=cv2.BORDER_CONSTANT)
+    count = _window_count(guide.shape, k)
     i0 = np.float32(np.mean(guide, dtype=np.float64))
     ic = np.ascontiguousarray(guide - i0)
     mean_i = _window_mean(ic, k, count)

@@ -184,8 +184,8 @@ def _compression(p_lo: float, p_hi: float, target_range: float) -> float:
     return 1.0 if span <= target_range else float(target_range) / span
 
 
-def compose(log_lum, base_z, p_hi: float, compression: float, detail_gain: float = 1.0) -> np.ndarray:
-    """Steps 4, 6, 7: ``Y = clip(10^(c (b~ - p_hi) + g (l - b~)), 0, 1)``, float32 linear luminance."""
+def log_output(log_lum, base_z, p_hi: float, compression: float, detail_gain: float = 1.0) -> np.ndarray:
+    """Steps 4 and 6: ``l' = min(c (b~ - p_hi) + g (l - b~), 0)``, float32 (log10 of the output ``Y``)."""
     l = np.asarray(log_lum, dtype=np.float32)
     b = np.asarray(base_z, dtype=np.float32)
     c = np.float32(compression)
@@ -197,6 +197,12 @@ def compose(log_lum, base_z, p_hi: float, compression: float, detail_gain: float
     x += t
     del t
     np.minimum(x, 0, out=x)  # Y <= 1; also keeps 10^x from overflowing
+    return x
+
+
+def compose(log_lum, base_z, p_hi: float, compression: float, detail_gain: float = 1.0) -> np.ndarray:
+    """Steps 4, 6, 7: ``Y = clip(10^(c (b~ - p_hi) + g (l - b~)), 0, 1)``, float32 linear luminance."""
+    x = log_output(log_lum, base_z, p_hi, compression, detail_gain)
     x *= np.float32(math.log(10.0))
     return np.exp(x, out=x)
 
@@ -241,7 +247,12 @@ def fs_ltmo_decompose(lum, *, mask=None, eps_rel: float = 1e-6, radius: int | No
     _check_params(sigma_z, truncate, eps_g, 1.0, eps_rel)
     r = guided_radius(lum.shape) if radius is None else int(radius)
     eps = relative_epsilon(lum, eps_rel)
-    l = log_luminance(lum, eps)
+    l = np.empty_like(lum)
+
+    def log_one(k):
+        l[k] = log_luminance(lum[k], eps)
+
+    _per_slice(log_one, lum.shape[0])
     b = base_layer(l, r, eps_g)
     if to_ref is None:
         bz = smooth_along_z(b, sigma_z, truncate)
@@ -433,20 +444,39 @@ def local_outputs(radiance, *, decades: float = SFF_DECADES, to_ref=None, to_nat
     detail_gain = params.pop("detail_gain", 1.0)
     _check_params(params.get("sigma_z", 1.5), params.get("truncate", 3.0), params.get("eps_g", 0.16),
                   detail_gain, params.get("eps_rel", 1e-6))
-    if not (lum > 0).any():
+    if not decades > 0:
+        raise ValueError(f"decades must be > 0, got {decades}")
+    if not (lum > 0).any():  # a black stack stays black
         y = np.zeros(lum.shape, np.float32)
-    else:
-        dec = fs_ltmo_decompose(lum, to_ref=to_ref, to_native=to_native, **params)
-        l, bz, st = dec.log_lum, dec.base_z, dec.stats
-        del dec  # the per-slice base b is not needed any more
-        y = compose(l, bz, st.p_hi, st.compression, detail_gain)
-        del l, bz
-    focus = log_encode(y, decades)
-    if colour:
-        return encode(restore_colour(rad, lum, y, saturation), "gamma", display_gamma), focus
-    np.clip(y, 0.0, 1.0, out=y)  # gamma_encode, in place: y is ours
-    np.power(y, np.float32(1.0 / float(display_gamma)), out=y, dtype=np.float32)
-    return y, focus
+        focus = log_encode(y, decades)
+        if colour:
+            return encode(restore_colour(rad, lum, y, saturation), "gamma", display_gamma), focus
+        return y, focus
+    dec = fs_ltmo_decompose(lum, to_ref=to_ref, to_native=to_native, **params)
+    l, bz, st = dec.log_lum, dec.base_z, dec.stats
+    del dec  # the per-slice base b is not needed any more
+    # Per slice, from l' = log10 Y (<= 0): focus = clip(1 + l'/D, 0, 1) is log_encode(Y) without the
+    # exp / log10 round trip, display = Y^(1/gamma) = 10^(l'/gamma) (grey) -- one exp per pixel.
+    focus = np.empty(l.shape, np.float32)
+    display = np.empty(rad.shape, np.float32)
+    ln10 = math.log(10.0)
+
+    def one(k):
+        x = log_output(l[k], bz[k], st.p_hi, st.compression, detail_gain)
+        f = x * np.float32(1.0 / float(decades))
+        f += np.float32(1.0)
+        np.maximum(f, 0.0, out=f)  # and <= 1 since l' <= 0
+        focus[k] = f
+        if colour:
+            x *= np.float32(ln10)
+            y = np.exp(x, out=x)
+            display[k] = encode(restore_colour(rad[k], lum[k], y, saturation), "gamma", display_gamma)
+        else:
+            x *= np.float32(ln10 / float(display_gamma))
+            np.exp(x, out=display[k])
+
+    _per_slice(one, l.shape[0])
+    return display, focus
 
 
 # --------------------------------------------------------------------------------------------
