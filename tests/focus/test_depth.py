@@ -341,3 +341,101 @@ def test_fixed_threshold_and_no_fill():
     assert r.threshold_db == 20.0
     np.testing.assert_array_equal(r.reliable, r.reliable & (r.reliability >= 20.0))
     np.testing.assert_allclose(r.depth, index_to_z(r.subslice, s.z))
+
+
+# ------------------------------------------------------------------------------------------
+# the halo gate and the contrast-unit peak floor
+
+
+def _halo_scene(seed: int = 3):
+    """A bright textured region (radiance x 1000) at slice 9 beside a dark one at slice 0, imaged with
+    the gather blur of ``_synth`` (every pixel blurred by its own distance to focus), log-encoded as
+    the HDR focus images are, plus noise.  Returns (images, z, true slice, bright mask)."""
+    from _synth import blur_ladder, make_texture, space_variant_blur
+
+    h, w, p = 96, 128, 12
+    z = np.arange(p, dtype=np.float32)
+    bright = np.zeros((h, w), bool)
+    bright[:, :40] = True
+    height = np.where(bright, np.float32(9), np.float32(0)).astype(np.float32)
+    radiance = make_texture((h, w), 1.0, seed=seed) * np.where(bright, 1000.0, 1.0).astype(np.float32)
+    blur, step = 1.2, 0.25
+    ladder = blur_ladder(radiance, blur * p + 1, step)
+    stack = np.stack([space_variant_blur(ladder, np.minimum(0.5 + blur * np.abs(height - zp), blur * p), step)
+                      for zp in z])
+    images = (np.log10(np.maximum(stack, 1e-3)) / 3.5).astype(np.float32)
+    images += np.random.default_rng(seed).normal(0, 0.002, images.shape).astype(np.float32)
+    return images, z, height, bright
+
+
+@pytest.mark.parametrize("operator", ["TENG", "HISR"])
+def test_halo_gate_rejects_the_defocused_neighbours_edge_and_keeps_genuine_peaks(operator):
+    images, z, height, bright = _halo_scene()
+    vol = D.edge_aware_volume(images, operator, 9)
+    guide = images[len(z) // 2]
+    plain = estimate_depth(vol, z, window=9, guide=guide)
+    gated = estimate_depth(vol, z, window=9, guide=guide, images=images)
+    col = np.arange(images.shape[2])[None, :]
+    band = ~bright & (col >= 40) & (col < 70)  # the dark side within 30 px of the bright edge
+    far = ~bright & (col >= 90)
+    wrong = lambda r: r.reliable & (np.abs(r.subslice - height) > 1)  # noqa: E731
+    # the effect: without the gate a third of the band has confident peaks at the neighbour's side
+    assert wrong(plain)[band].mean() > 0.2
+    # with it, (almost) no reliable pixel of the band is wrong, and the fill is more accurate
+    assert wrong(gated)[band].mean() < 0.01
+    rmse = lambda r: float(np.sqrt(np.mean((r.depth - height) ** 2)))  # noqa: E731
+    assert rmse(gated) < 0.75 * rmse(plain)
+    # genuine peaks are kept: away from the edge, and on the bright side itself
+    for region in (far, bright):
+        kept = (gated.reliable & plain.reliable)[region].sum() / max(plain.reliable[region].sum(), 1)
+        assert kept > 0.97
+    assert np.abs(gated.subslice - height)[far & gated.reliable].max() <= 1
+
+
+def test_halo_is_invariant_to_gain_and_offset_and_silent_on_a_flat_scene():
+    images, z, height, bright = _halo_scene()
+    idx = np.argmax(D.edge_aware_volume(images, "TENG", 9), axis=0)
+    h0 = D.halo(images, idx, 9)
+    np.testing.assert_array_equal(h0, D.halo(3.0 * images + 0.5, idx, 9))
+    assert h0[~bright].mean() > 0.2
+    # one textured surface, the same everywhere: the window means do not move beyond the noise
+    from _synth import synth_stack
+
+    s = synth_stack((64, 64), 11, surface="plane", blur=1.0, seed=2, noise=0.005)
+    idx = np.argmax(modified_laplacian_volume(s.stack), axis=0)
+    assert D.halo(s.stack, idx, 9).mean() < 0.02
+
+
+def test_operator_degree_is_the_homogeneity_of_the_operator():
+    from hdrsff.focus import focus_volume
+
+    expected = {"SML": 1, "LAPD": 1, "HISR": 1, "SFIL": 1, "GRA3": 1, "TENG": 2, "GLVA": 2, "LAPE": 2, "TENV": 4,
+                "HELM": 0}
+    rng = np.random.default_rng(7)
+    img = (0.2 + 0.2 * rng.random((3, 40, 40))).astype(np.float32)
+    for name, k in expected.items():
+        assert D.operator_degree(name) == k
+        f1 = focus_volume(img, name, 5)[1, 6:-6, 6:-6]
+        f3 = focus_volume(1.5 * img, name, 5)[1, 6:-6, 6:-6]
+        np.testing.assert_allclose(f3, f1 * np.float32(1.5 ** k), rtol=2e-3, atol=1e-12)
+
+
+def test_peak_floor_is_in_units_of_image_contrast():
+    # focus curves of a contrast map C: one area 20 dB of contrast below the rest
+    rng = np.random.default_rng(4)
+    h, w, p = 40, 40, 13
+    contrast = np.where(np.arange(w)[None, :] < 20, 1.0, 0.1).repeat(h, 0)
+    mu = rng.uniform(4, 8, (h, w))
+    x = np.arange(p)[:, None, None]
+    curve = (contrast * (0.05 + np.exp(-((x - mu) ** 2) / (2 * 1.5 ** 2)))).astype(np.float32)
+    kw = dict(fill=False, threshold_db=0.0, end_prominence=None, bimodal_ratio=None)
+    for k in (1, 2, 4):
+        vol = curve ** np.float32(k)  # an operator of degree k
+        r = estimate_depth(vol, None, degree=k, **kw)
+        assert r.reliable[:, 20:].mean() > 0.99  # 20 dB below: above the 30 dB floor, whatever k
+        old = estimate_depth(vol, None, degree=1, **kw)  # the floor on the focus value: 20 k dB below
+        assert old.reliable[:, 20:].mean() == (1.0 if k == 1 else 0.0)
+    # 40 dB of contrast below: under the floor for every k
+    curve2 = np.where(np.arange(w)[None, None, :] < 20, curve, curve * np.float32(0.1))
+    for k in (1, 2, 4):
+        assert estimate_depth(curve2 ** np.float32(k), None, degree=k, **kw).reliable[:, 20:].mean() == 0.0

@@ -10,8 +10,11 @@ section 2.2, tag SFF16) with the fixes the spec asks for:
    where the Gaussian fit does not exist, and a one-sided fit for peaks at the stack ends whose
    depth is clamped to the end (:func:`interpolate_peak`);
 3. the reliability ``R`` of Pertuz, Puig & Garcia (IMAVIS 2013) in the ``fstack.m`` (FST16)
-   form with the peak focus *value* (:func:`reliability`), plus two gates: an end peak must
-   stand out of its curve, and a curve with two distinct peaks (:func:`bimodal`) is unreliable;
+   form with the peak focus *value* (:func:`reliability`), plus gates: an end peak must stand
+   out of its curve, a curve with two distinct peaks (:func:`bimodal`) is unreliable, the peak
+   must lie above a floor in units of image contrast (the operator's homogeneity degree,
+   :func:`operator_degree`), and, given the focus images, a peak at a slice where the light of a
+   defocused neighbour is sweeping through the window is unreliable (:func:`halo`);
 4. an edge-aware, dense fill of the unreliable pixels from the reliable ones: push-pull with
    joint bilateral upsampling (:func:`fill_unreliable`), and an optional median filter.
 
@@ -43,6 +46,8 @@ __all__ = [
     "aggregate_focus",
     "edge_aware_volume",
     "bimodal",
+    "halo",
+    "operator_degree",
     "index_to_z",
     "z_to_index",
 ]
@@ -866,13 +871,146 @@ FILL_SIGMA_RANGE = 0.3
 
 
 PEAK_FLOOR_DB = 30.0
-"""Pixels whose peak focus value is more than this many dB below the 90th percentile of the peak
-map are unreliable (see :func:`estimate_depth`)."""
+"""Pixels whose peak focus value is more than this many dB *of image contrast* below the 90th
+percentile of the peak map are unreliable (see :func:`estimate_depth`): ``30 k`` dB of the focus
+value for an operator of homogeneity degree ``k`` (:func:`operator_degree`)."""
+
+HALO_DRIFT = 0.1
+""":func:`halo`: a peak is a halo where the window's mean intensity at the peak slice lies more than
+this fraction of its range over the stack away from both of its extremes."""
+
+HALO_CONTRAST = 1.0
+""":func:`halo`: the test applies where the range over the stack of the window's mean intensity
+exceeds this many times the window's own standard deviation at the peak slice."""
+
+HALO_MARGIN = 4
+""":func:`halo`: the mean is taken over ``(window + HALO_MARGIN)`` pixels square, the support of a
+focus value (the ``window`` plus the reach of a 5 x 5 stencil on either side)."""
+
+
+def halo(images, index, window: int = 9, *, drift: float = HALO_DRIFT, contrast: float = HALO_CONTRAST,
+         margin: int = HALO_MARGIN) -> np.ndarray:
+    """Pixels whose focus peak is the defocused edge of a neighbour, not their own surface.
+
+    A defocused image mixes into every pixel the light of its neighbourhood within the blur
+    radius; at its in-focus slice the pixel shows its own radiance.  So the mean intensity of the
+    window a focus value is computed on, ``m_p(x) = B_s[I_p](x)`` (an ``s x s`` box mean of the
+    focus image of slice ``p``, ``s = window + margin``), is *at an extremum over p* (or constant)
+    at the slice where that window is in focus: brighter neighbours at other heights raise it as
+    the focus moves away, darker ones lower it.  Where a much brighter feature at another height
+    lies within the blur radius -- a dark mould beside a polished die, a matte card beside a glossy
+    letter's highlight -- its blurred edge sweeps through the window as the focus moves, and the
+    log-contrast ramp it draws there has a focus value far above the window's own texture: the
+    focus curve then peaks where that ramp is steepest, in the middle of the change of ``m``,
+    not at the surface.  This test marks such peaks:
+
+    ``halo(x) = [min(c - lo, hi - c) > drift (hi - lo)]  and  [hi - lo > contrast * sd_k(x)]``
+
+    with ``lo, hi = min_p m_p(x), max_p m_p(x)``, ``c = m_k(x)`` at the argmax slice ``k`` and
+    ``sd_k`` the standard deviation of ``I_k`` over the ``window x window`` window: the peak's
+    mean intensity lies more than ``drift`` of its range from both extremes, and the mean moves
+    over the stack by more than the window's own texture contrast (elsewhere the range of the
+    mean is camera noise and the test would be noise too).  The gate is ours (hdrsff); it holds
+    for any focus operator, since it looks at the images, not at the focus values.
+
+    Parameters
+    ----------
+    images : (P, H, W) array
+        The focus images the focus volume was measured on (any intensity scale: the test is
+        invariant to a gain and an offset).
+    index : (H, W) int array
+        Slice of each pixel's focus peak (the argmax).
+    window : int
+        The focus window (pixels).
+    drift, contrast, margin : float, float, int
+        :data:`HALO_DRIFT`, :data:`HALO_CONTRAST`, :data:`HALO_MARGIN`.
+
+    Returns
+    -------
+    bool (H, W)
+
+    Notes
+    -----
+    Measured (``docs/experiments.md``, Table 1 section): on the simulated chip the halo peaks of
+    the first-order operators (HISR, SFIL, TENG, GDER, ...) on the mould between the copper
+    fingers were 5-19 % of the frame, reliable and 3-13 slices off; the test rejects most of them
+    and the fill takes the mould's depth from its genuine pixels.  The earlier test "the window is
+    darker at the peak than at some other slice" is backwards: a dark pixel beside a bright one is
+    darkest exactly at its own focus.
+    """
+    g = np.asarray(images, dtype=np.float32)
+    idx = np.asarray(index)
+    if g.ndim != 3 or idx.shape != g.shape[1:]:
+        raise ValueError(f"images {g.shape} must be (P, H, W) with index {idx.shape} = (H, W)")
+    win = max(1, int(window))
+    side = win + max(0, int(margin))
+    p = g.shape[0]
+    lo = np.full(idx.shape, np.inf, np.float32)
+    hi = np.full(idx.shape, -np.inf, np.float32)
+    c = np.zeros(idx.shape, np.float32)
+    sd = np.zeros(idx.shape, np.float32)
+    for k in range(p):
+        im = np.ascontiguousarray(g[k])
+        m = cv2.blur(im, (side, side), borderType=cv2.BORDER_REFLECT)
+        np.minimum(lo, m, out=lo)
+        np.maximum(hi, m, out=hi)
+        at = idx == k
+        if at.any():
+            mw = cv2.blur(im, (win, win), borderType=cv2.BORDER_REFLECT)
+            m2 = cv2.blur(im * im, (win, win), borderType=cv2.BORDER_REFLECT)
+            c[at] = m[at]
+            sd[at] = np.sqrt(np.maximum(m2[at] - mw[at] * mw[at], 0))
+    rng = hi - lo
+    return (np.minimum(c - lo, hi - c) > np.float32(drift) * rng) & (rng > np.float32(contrast) * sd)
+
+
+_DEGREES: dict[str, float] = {}
+
+
+def _degree(degree) -> float:
+    """The exponent of the peak floor: ``max(degree, 1)`` (operators of degree below 1, the ratios
+    and partly scale-invariant measures such as HELM or DCTR, keep the floor on the focus value)."""
+    k = float(degree)
+    if not (np.isfinite(k) and k >= 0):
+        raise ValueError(f"degree must be a number >= 0, got {degree!r}")
+    return max(k, 1.0)
+
+
+def operator_degree(operator: str) -> float:
+    """Homogeneity degree ``k`` of a focus operator, ``F(a I) = a^k F(I)``, measured.
+
+    The operator is applied to a fixed random probe stack and to twice that stack; ``k`` is the
+    median over the pixels of ``log2(F(2 I) / F(I))``, rounded to an integer when within 0.05 of
+    one.  Every Table 1 operator is exactly homogeneous: ``k = 1`` for the Laplacian / wavelet /
+    frequency / range measures (SML, LAPM, LAPD, WAVS, SWML, SFRQ, GRAT, HISR, SFIL, LAP3, GRA3),
+    ``k = 2`` for the energies and variances (TENG, GDER, GLVM, GLVA, WAVV, BREN, LAPE, LAPV, GRAS,
+    GRAE), ``k = 4`` for TENV (the variance of the Tenengrad); ratios such as HELM, DCTR, WAVR
+    have ``k = 0``.  So ``20 log10`` of a focus value is ``k`` times the image contrast in dB, and
+    a floor in dB of image contrast is ``k`` times that on the focus value (:data:`PEAK_FLOOR_DB`;
+    for ``k < 1`` the floor stays on the focus value).  Cached per operator.
+    """
+    from . import focus_volume, get_operator
+
+    name = get_operator(operator).name
+    if name not in _DEGREES:
+        rng = np.random.default_rng(12345)
+        base = cv2.GaussianBlur(rng.random((3, 48, 48), dtype=np.float32).reshape(3 * 48, 48), (0, 0), 1.0)
+        probe = (0.1 + 0.3 * base.reshape(3, 48, 48)).astype(np.float32)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            f1 = focus_volume(probe, name, 5)[1, 8:-8, 8:-8]
+            f2 = focus_volume(2 * probe, name, 5)[1, 8:-8, 8:-8]
+            ratio = np.log2(f2 / f1)
+        ratio = ratio[np.isfinite(ratio) & (f1 > 0)]
+        k = float(np.median(ratio)) if ratio.size else 1.0
+        _DEGREES[name] = float(round(k)) if abs(k - round(k)) < 0.05 else round(k, 3)
+    return _DEGREES[name]
+
 
 
 def _finish(volume, z, index, *, interpolation, window, median, threshold_db, fill, guide, support, step,
             peak_floor_db=PEAK_FLOOR_DB, fit=None, end_prominence=END_PROMINENCE,
-            bimodal_ratio=BIMODAL_RATIO) -> DepthResult:
+            bimodal_ratio=BIMODAL_RATIO, images=None, degree: float = 1.0,
+            halo_drift: float | None = HALO_DRIFT) -> DepthResult:
     """Shared tail of :func:`estimate_depth` and the quad-tree: fit, R, threshold, gates, fill."""
     p = volume.shape[0]
     zz = _check_z(z, p)
@@ -894,8 +1032,14 @@ def _finish(volume, z, index, *, interpolation, window, median, threshold_db, fi
     if bimodal_ratio is not None and p >= 3:
         reliable &= ~bimodal(volume, index, bimodal_ratio, median=med)
     if peak_floor_db is not None and reliable.any():
+        # the floor is in dB of image contrast: k times that on a focus value of degree k
         ref = float(np.percentile(peak, 90))
-        reliable &= peak >= np.float32(ref * 10.0 ** (-float(peak_floor_db) / 20.0))
+        reliable &= peak >= np.float32(ref * 10.0 ** (-float(peak_floor_db) * _degree(degree) / 20.0))
+    if images is not None and halo_drift is not None and p >= 3 and reliable.any():
+        g = np.asarray(images)
+        if g.shape != volume.shape:
+            raise ValueError(f"images {g.shape} must have the focus volume's shape {volume.shape}")
+        reliable &= ~halo(g, index, window, drift=halo_drift)
     depth = index_to_z(sub, zz)
     if fill:
         depth = fill_unreliable(depth, reliable, guide, sigma_range=FILL_SIGMA_RANGE, median=median)
@@ -929,6 +1073,9 @@ def estimate_depth(
     peak_floor_db: float | None = PEAK_FLOOR_DB,
     end_prominence: float | None = END_PROMINENCE,
     bimodal_ratio: float | None = BIMODAL_RATIO,
+    images=None,
+    degree: float = 1.0,
+    halo_drift: float | None = HALO_DRIFT,
 ) -> DepthResult:
     """Depth map from a focus volume: argmax, sub-slice interpolation, reliability, fill.
 
@@ -959,11 +1106,12 @@ def estimate_depth(
     step : int
         Slice step of the three-point fit when ``support=1`` (Pertuz: 2).
     peak_floor_db : float or None
-        Also unreliable: pixels whose peak focus value lies more than this many dB below the
-        90th percentile of the peak map (default 30 dB, i.e. 3 %).  In a textureless patch the
-        focus curve is zero but for quantisation-level leaks of the surrounding texture at
-        defocused slices; such a curve can be a clean, narrow "peak" with a high R.  ``None``
-        disables the gate.
+        Also unreliable: pixels whose peak focus value lies more than this many dB *of image
+        contrast* below the 90th percentile of the peak map (default 30 dB, i.e. 3 % of the
+        contrast), i.e. ``peak_floor_db * degree`` dB of the focus value.  In a textureless
+        patch the focus curve is zero but for quantisation-level leaks of the surrounding
+        texture at defocused slices; such a curve can be a clean, narrow "peak" with a high R.
+        ``None`` disables the gate.
     end_prominence : float or None
         A peak at the first or last slice is reliable only if it is at least this many times
         the median of its curve (default 2): the one-sided fit of an end peak can fit a flat,
@@ -972,11 +1120,23 @@ def estimate_depth(
     bimodal_ratio : float or None
         Curves with a second, distinct peak at least this fraction of the first (above the
         curve's median; :func:`bimodal`) are unreliable (default 0.5).  ``None`` disables.
+    images : (P, H, W) array, optional
+        The focus images the volume was measured on.  When given, peaks that :func:`halo` marks
+        (the defocused edge of a brighter or darker neighbour sweeping through the window) are
+        unreliable.  Without them the gate cannot be evaluated and is skipped.
+    degree : float
+        Homogeneity degree ``k`` of the focus operator, ``F(a I) = a^k F(I)``
+        (:func:`operator_degree`: 1 for SML, 2 for TENG, 4 for TENV); sets the peak floor in
+        units of image contrast (``max(k, 1)`` times ``peak_floor_db`` on the focus value).
+        Default 1.
+    halo_drift : float or None
+        ``drift`` of :func:`halo` (default :data:`HALO_DRIFT`); ``None`` disables the halo gate.
 
     Returns
     -------
     DepthResult
-        ``reliable = valid fit & R >= threshold & peak above the floor``; ``depth`` is the fill
+        ``reliable = valid fit & R >= threshold & the gates`` (end prominence, bimodality, peak
+        floor, and the halo test when ``images`` are given); ``depth`` is the fill
         of the reliable depths (or the raw interpolated depth when ``fill=False``).
 
     The fill's bilateral range sigma is :data:`FILL_SIGMA_RANGE` (0.3 of the guide's range; the
@@ -1000,7 +1160,8 @@ def estimate_depth(
     index = np.argmax(v, axis=0).astype(np.int32)
     return _finish(v, z, index, interpolation=interpolation, window=window, median=median,
                    threshold_db=threshold_db, fill=fill, guide=guide, support=support, step=step,
-                   peak_floor_db=peak_floor_db, end_prominence=end_prominence, bimodal_ratio=bimodal_ratio)
+                   peak_floor_db=peak_floor_db, end_prominence=end_prominence, bimodal_ratio=bimodal_ratio,
+                   images=images, degree=degree, halo_drift=halo_drift)
 
 
 # ----------------------------------------------------------------------------------------------
