@@ -625,15 +625,22 @@ class StreamingLocal:
             self._stats = LocalStats(self._stats.eps, p_lo, p_hi,
                                      _compression(p_lo, p_hi, self.target_range), self._stats.radius)
         rad, l = self._pending.pop(k)
-        y = compose(l, bz, self._stats.p_hi, self._stats.compression, self.detail_gain)
+        x = log_output(l, bz, self._stats.p_hi, self._stats.compression, self.detail_gain)  # log10 Y
         for j in [j for j in self._bases if j < k + 1 - self.taps]:
             del self._bases[j]  # no later slice needs it
-        f = log_encode(y) if self.focus else None
+        f = None
+        if self.focus:  # log_encode(Y) = clip(1 + log10(Y) / D, 0, 1), from log10 Y directly
+            f = x * np.float32(1.0 / SFF_DECADES)
+            f += np.float32(1.0)
+            np.maximum(f, 0.0, out=f)
         if rad.ndim == 3:
-            y = restore_colour(rad, luminance(rad, colour=True), y, self.saturation)
-        if self.focus:
-            return k, encode(y, "gamma", self.display_gamma), f
-        return k, encode(y, "gamma", self.display_gamma)
+            x *= np.float32(math.log(10.0))
+            y = restore_colour(rad, luminance(rad, colour=True), np.exp(x, out=x), self.saturation)
+            v = encode(y, "gamma", self.display_gamma)
+        else:  # Y^(1/gamma) = 10^(log10 Y / gamma): one exp
+            x *= np.float32(math.log(10.0) / self.display_gamma)
+            v = np.exp(x, out=x)
+        return (k, v, f) if self.focus else (k, v)
 
     # -- API ------------------------------------------------------------------------------
     def push(self, radiance_slice) -> list[tuple[int, np.ndarray]]:
