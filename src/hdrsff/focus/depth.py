@@ -933,7 +933,7 @@ def halo(images, index, window: int = 9, *, drift: float = HALO_DRIFT, contrast:
     -----
     Measured (``docs/experiments.md``, Table 1 section): on the simulated chip the halo peaks of
     the first-order operators (HISR, SFIL, TENG, GDER, ...) on the mould between the copper
-    fingers were 5-19 % of the frame, reliable and 3-13 slices off; the test rejects most of them
+    fingers were 7-19 % of the frame (seed 0), reliable and 4-13 slices off; the test rejects most of them
     and the fill takes the mould's depth from its genuine pixels.  The earlier test "the window is
     darker at the peak than at some other slice" is backwards: a dark pixel beside a bright one is
     darkest exactly at its own focus.
