@@ -257,13 +257,17 @@ def tonemapped_grey(stack, hdr, name: str) -> np.ndarray:
 
 def depth_map(grey: np.ndarray, z_um, operator: str, *, window: int = 9, reference_index: int | None = None):
     """Depth (µm) of a grey stack with ``operator``: the pipeline's focus volume
-    (:func:`hdrsff.pipeline.focus_volume_of`) then :func:`estimate_depth`, with the defaults and the
-    guide image (the reference slice) of :func:`hdrsff.pipeline.reconstruct`."""
+    (:func:`hdrsff.pipeline.focus_volume_of`) then :func:`estimate_depth`, with the defaults, the
+    guide image (the reference slice), the focus images (for the halo gate) and the operator's
+    homogeneity degree (for the peak floor, :func:`hdrsff.focus.depth.operator_degree`), as
+    :func:`hdrsff.pipeline.reconstruct` passes them."""
+    from .focus.depth import operator_degree
     from .pipeline import focus_volume_of
 
     ref = grey.shape[0] // 2 if reference_index is None else int(reference_index)
     vol = focus_volume_of(grey, operator, window)
-    return estimate_depth(vol, np.asarray(z_um, np.float64), window=window, guide=grey[ref]).depth
+    return estimate_depth(vol, np.asarray(z_um, np.float64), window=window, guide=grey[ref], images=grey,
+                          degree=operator_degree(operator)).depth
 
 
 def score(depth: np.ndarray, trial: Trial) -> dict:

@@ -22,7 +22,7 @@ from . import __version__
 from . import io as hio
 from .errors import HdrsffError
 from .focus import focus_measure, get_operator
-from .focus.depth import DepthResult, estimate_depth
+from .focus.depth import DepthResult, estimate_depth, operator_degree
 from .focus.quadtree import quadtree_depth
 from .fusion import all_in_focus
 from .merge import merge_bracket
@@ -443,6 +443,7 @@ def reconstruct(
     if align and P > 1 and hdr is None:
         with timer("align"):
             alignment = register(grey)
+    gate_images, gate_to_ref = grey, None  # the focus images, on each slice's own grid
     with timer("focus"):
         # focus is measured on every slice's own grid, then the volume is registered
         # (hdrsff.align.warp_volume: resampling the images would blur them by their sub-pixel phase)
@@ -452,6 +453,12 @@ def reconstruct(
 
         with timer("align"):
             volume = warp_volume(volume, alignment)
+            from .align import warp_slice
+
+            def gate_to_ref(k, m, mats=alignment.matrices, shp=(H, W)):
+                # the halo gate's window statistics, smooth maps, onto the output grid as the volume
+                return warp_slice(m, mats[k], shp, interpolation=1, clip=False)  # cv2.INTER_LINEAR
+
             # the images the all-in-focus image is composed of (display images: bicubic is
             # enough); the reference slice's own grid is the output grid, so the guide of the
             # depth fill needs no warp.  hdr.radiance / hdr.saturated stay on each slice's grid
@@ -474,16 +481,21 @@ def reconstruct(
         kw = dict(interpolation=interpolation, window=window, median=median, guide=ref)
         if threshold_db is not None:
             kw["threshold_db"] = threshold_db
+        # the halo gate gets the focus images (their window statistics are registered like the
+        # volume); the peak floor is in units of image contrast, for the operator's degree
+        kw.update(images=gate_images, degree=operator_degree(op.name), images_to_ref=gate_to_ref)
         if method == "pixel":
             result = estimate_depth(volume, z, **kw)
         else:
             result = quadtree_depth(volume, z, **kw)
         if alignment is not None and not alignment.coverage.all():
             # pixels that some slice never covers have no complete focus curve: refill them
-            from .focus.depth import fill_unreliable, index_to_z
+            from .focus.depth import FILL_SIGMA_RANGE, fill_unreliable, index_to_z
 
             result.reliable &= alignment.coverage
-            result.depth = fill_unreliable(index_to_z(result.subslice, z), result.reliable, ref, median=median)
+            # the same fill as estimate_depth's (its range sigma: the default 0.1 pulls harder)
+            result.depth = fill_unreliable(index_to_z(result.subslice, z), result.reliable, ref,
+                                           sigma_range=FILL_SIGMA_RANGE, median=median)
     with timer("fusion"):
         # HDR: the display images (registered above when aligned), not the log-encoded focus images
         images = colour if colour is not None else (hdr.display if hdr is not None else grey)

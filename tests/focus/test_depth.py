@@ -406,6 +406,25 @@ def test_halo_is_invariant_to_gain_and_offset_and_silent_on_a_flat_scene():
     assert D.halo(s.stack, idx, 9).mean() < 0.02
 
 
+def test_halo_of_unregistered_slices_from_their_own_grids():
+    """``to_ref``: the window statistics are taken on each slice's own grid and resampled onto the
+    output grid.  Slices displaced by whole pixels (the statistics then move exactly) give the same
+    test as the registered slices, away from the borders the shift wraps."""
+    images, z, height, bright = _halo_scene()
+    idx = np.argmax(D.edge_aware_volume(images, "TENG", 9), axis=0)
+    shifts = [(int(k % 3) - 1, int(k % 5) - 2) for k in range(len(z))]
+    native = np.stack([np.roll(images[k], s, axis=(0, 1)) for k, s in enumerate(shifts)])
+
+    def to_ref(k, m):
+        return np.roll(m, (-shifts[k][0], -shifts[k][1]), axis=(0, 1))
+
+    ref = D.halo(images, idx, 9)
+    got = D.halo(native, idx, 9, to_ref=to_ref)
+    inner = (slice(12, -12), slice(12, -12))
+    np.testing.assert_array_equal(got[inner], ref[inner])
+    assert ref[inner].mean() > 0.05  # the test does mark pixels here
+
+
 def test_operator_degree_is_the_homogeneity_of_the_operator():
     from hdrsff.focus import focus_volume
 

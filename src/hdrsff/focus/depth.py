@@ -889,7 +889,7 @@ focus value (the ``window`` plus the reach of a 5 x 5 stencil on either side).""
 
 
 def halo(images, index, window: int = 9, *, drift: float = HALO_DRIFT, contrast: float = HALO_CONTRAST,
-         margin: int = HALO_MARGIN) -> np.ndarray:
+         margin: int = HALO_MARGIN, to_ref=None) -> np.ndarray:
     """Pixels whose focus peak is the defocused edge of a neighbour, not their own surface.
 
     A defocused image mixes into every pixel the light of its neighbourhood within the blur
@@ -924,6 +924,12 @@ def halo(images, index, window: int = 9, *, drift: float = HALO_DRIFT, contrast:
         The focus window (pixels).
     drift, contrast, margin : float, float, int
         :data:`HALO_DRIFT`, :data:`HALO_CONTRAST`, :data:`HALO_MARGIN`.
+    to_ref : callable ``(k, map) -> map``, optional
+        For a stack whose slices are not registered: ``images`` are on each slice's own grid,
+        ``index`` on the output grid, and ``to_ref`` resamples an (H, W) float32 map of slice ``k``
+        onto it (e.g. :func:`hdrsff.align.warp_slice`).  The window statistics are computed on
+        each slice's own grid and only these smooth maps are resampled -- resampling the images
+        would low-pass their texture by its sub-pixel phase and bias ``sd``.
 
     Returns
     -------
@@ -952,14 +958,19 @@ def halo(images, index, window: int = 9, *, drift: float = HALO_DRIFT, contrast:
     for k in range(p):
         im = np.ascontiguousarray(g[k])
         m = cv2.blur(im, (side, side), borderType=cv2.BORDER_REFLECT)
+        if to_ref is not None:
+            m = np.asarray(to_ref(k, m), np.float32)
         np.minimum(lo, m, out=lo)
         np.maximum(hi, m, out=hi)
         at = idx == k
         if at.any():
             mw = cv2.blur(im, (win, win), borderType=cv2.BORDER_REFLECT)
             m2 = cv2.blur(im * im, (win, win), borderType=cv2.BORDER_REFLECT)
+            sdk = np.sqrt(np.maximum(m2 - mw * mw, 0))
+            if to_ref is not None:
+                sdk = np.asarray(to_ref(k, sdk), np.float32)
             c[at] = m[at]
-            sd[at] = np.sqrt(np.maximum(m2[at] - mw[at] * mw[at], 0))
+            sd[at] = sdk[at]
     rng = hi - lo
     return (np.minimum(c - lo, hi - c) > np.float32(drift) * rng) & (rng > np.float32(contrast) * sd)
 
@@ -1010,7 +1021,7 @@ def operator_degree(operator: str) -> float:
 def _finish(volume, z, index, *, interpolation, window, median, threshold_db, fill, guide, support, step,
             peak_floor_db=PEAK_FLOOR_DB, fit=None, end_prominence=END_PROMINENCE,
             bimodal_ratio=BIMODAL_RATIO, images=None, degree: float = 1.0,
-            halo_drift: float | None = HALO_DRIFT) -> DepthResult:
+            halo_drift: float | None = HALO_DRIFT, images_to_ref=None) -> DepthResult:
     """Shared tail of :func:`estimate_depth` and the quad-tree: fit, R, threshold, gates, fill."""
     p = volume.shape[0]
     zz = _check_z(z, p)
@@ -1039,7 +1050,7 @@ def _finish(volume, z, index, *, interpolation, window, median, threshold_db, fi
         g = np.asarray(images)
         if g.shape != volume.shape:
             raise ValueError(f"images {g.shape} must have the focus volume's shape {volume.shape}")
-        reliable &= ~halo(g, index, window, drift=halo_drift)
+        reliable &= ~halo(g, index, window, drift=halo_drift, to_ref=images_to_ref)
     depth = index_to_z(sub, zz)
     if fill:
         depth = fill_unreliable(depth, reliable, guide, sigma_range=FILL_SIGMA_RANGE, median=median)
@@ -1076,6 +1087,7 @@ def estimate_depth(
     images=None,
     degree: float = 1.0,
     halo_drift: float | None = HALO_DRIFT,
+    images_to_ref=None,
 ) -> DepthResult:
     """Depth map from a focus volume: argmax, sub-slice interpolation, reliability, fill.
 
@@ -1131,6 +1143,9 @@ def estimate_depth(
         Default 1.
     halo_drift : float or None
         ``drift`` of :func:`halo` (default :data:`HALO_DRIFT`); ``None`` disables the halo gate.
+    images_to_ref : callable ``(k, map) -> map``, optional
+        ``images`` are on each slice's own grid and the volume registered onto the output grid:
+        how to resample a map of slice ``k`` there (``to_ref`` of :func:`halo`).
 
     Returns
     -------
@@ -1161,7 +1176,7 @@ def estimate_depth(
     return _finish(v, z, index, interpolation=interpolation, window=window, median=median,
                    threshold_db=threshold_db, fill=fill, guide=guide, support=support, step=step,
                    peak_floor_db=peak_floor_db, end_prominence=end_prominence, bimodal_ratio=bimodal_ratio,
-                   images=images, degree=degree, halo_drift=halo_drift)
+                   images=images, degree=degree, halo_drift=halo_drift, images_to_ref=images_to_ref)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -285,6 +285,9 @@ def quadtree_depth(
     step: int = 1,
     peak_floor_db: float | None = PEAK_FLOOR_DB,
     maps=None,
+    images=None,
+    degree: float = 1.0,
+    images_to_ref=None,
 ) -> DepthResult:
     """Depth from the quad-tree decision map, refined per pixel to sub-slice precision.
 
@@ -299,7 +302,9 @@ def quadtree_depth(
 
     Parameters are those of :func:`estimate_depth` plus ``ratio``, ``min_block`` (pixels),
     ``clean``, ``search`` (slices), ``radius`` and ``min_area`` (pixels), and ``maps``: focus
-    maps for the decomposition only (e.g. Bai's SWML volume), default the volume itself.
+    maps for the decomposition only (e.g. Bai's SWML volume), default the volume itself;
+    ``images``, ``degree`` and ``images_to_ref`` are passed to the gates as by
+    :func:`estimate_depth` (the halo test, the peak floor in contrast units).
 
     Measured on the WLSR stacks 4 / 6 (LAPM, W = 9; ``python tests/focus/test_wlsr.py``): RMSE
     0.237 / 0.104 slices, the same as :func:`estimate_depth` on these clean stacks; on noisy
@@ -321,4 +326,4 @@ def quadtree_depth(
     index = _constrained_argmax(v, labels, search)
     return _finish(v, z, index, interpolation=interpolation, window=window, median=median,
                    threshold_db=threshold_db, fill=fill, guide=guide, support=support, step=step,
-                   peak_floor_db=peak_floor_db)
+                   peak_floor_db=peak_floor_db, images=images, degree=degree, images_to_ref=images_to_ref)
