@@ -158,8 +158,28 @@ def z_to_index(depth, z) -> np.ndarray:
     return np.clip(k + (d - z0[k]) / dz[k], 0, z.size - 1).astype(np.float32)
 
 
+def argmax_z(volume) -> tuple[np.ndarray, np.ndarray]:
+    """``(np.argmax(volume, axis=0), volume.max(axis=0))`` of a (P, H, W) volume, int32 and float32.
+
+    The same first-occurrence argmax, computed as the maximum (contiguous along the rows, fast)
+    followed by one comparison per slice from the last to the first: NumPy's argmax along the
+    strided first axis is ~3x slower."""
+    v = np.asarray(volume)
+    m = v.max(axis=0)
+    idx = np.zeros(v.shape[1:], np.int32)
+    for k in range(v.shape[0] - 1, 0, -1):
+        np.copyto(idx, np.int32(k), where=(v[k] == m))
+    np.copyto(idx, np.int32(0), where=(v[0] == m))
+    return idx, m
+
+
 def _take(volume: np.ndarray, idx: np.ndarray) -> np.ndarray:
     """``volume[idx[y, x], y, x]`` for an (H, W) integer index map."""
+    if volume.flags.c_contiguous and volume.ndim == 3 and idx.shape == volume.shape[1:]:
+        n = idx.size  # one gather at the flat positions idx * H W + (y W + x)
+        lin = idx.reshape(-1).astype(np.intp) * n
+        lin += np.arange(n, dtype=np.intp)
+        return np.take(volume.reshape(-1), lin).reshape(idx.shape)
     return np.take_along_axis(volume, idx[None].astype(np.intp, copy=False), axis=0)[0]
 
 
@@ -359,6 +379,30 @@ def _end_fit(volume, index, pos, dzm, f0, mu, var, amp, ok, tp=None):
     return mu, var, amp, ok
 
 
+def _adaptive_fit(volume, index, pos, dzm, half, log: bool, tp):
+    """:func:`_weighted_ls` with a per-pixel half-width, evaluated where it is needed.
+
+    Pixels with ``h = 1`` take the three-point fit (the least-squares parabola through three
+    points is their interpolant: the same fit, to rounding); the others are gathered into
+    columns, grouped by ``h`` (2-3, then 4 and more) so that each group runs over its own
+    ``2 h_max + 1`` slices -- a zero weight adds exactly nothing, so the result is the same as
+    one pass over the widest window."""
+    three = tp if log else _three_point(volume, index, pos, 1, False)
+    mu, var, amp, ok = (np.array(a, copy=True) for a in three)
+    hh = np.asarray(half)
+    for lo, hi in ((2, 3), (4, None)):
+        sel = (hh >= lo) if hi is None else ((hh >= lo) & (hh <= hi))
+        n = int(np.count_nonzero(sel))
+        if n == 0:
+            continue
+        cols = volume[:, sel][:, :, None]  # (P, N, 1)
+        ix, hx = index[sel][:, None], hh[sel][:, None]
+        got = _by_rows(lambda sl: _weighted_ls(cols[:, sl], ix[sl], pos, dzm, hx[sl], log), n)
+        for out, g in zip((mu, var, amp, ok), got):
+            out[sel] = g[:, 0]
+    return mu, var, amp, ok
+
+
 def _fit(volume: np.ndarray, index, method: str, z, support, step):
     """Core of :func:`interpolate_peak`: returns (subslice, sigma, amplitude, valid)."""
     p, h, w = volume.shape
@@ -387,8 +431,7 @@ def _fit(volume: np.ndarray, index, method: str, z, support, step):
         mu, var, amp, ok = tp if (fit_log and int(step) == 1 and p >= 3) else _three_point(volume, index, pos, step,
                                                                                              fit_log)
     else:
-        mu, var, amp, ok = _by_rows(lambda sl: _weighted_ls(volume[:, sl], index[sl], pos, dzm, half[sl], fit_log),
-                                    h)
+        mu, var, amp, ok = _adaptive_fit(volume, index, pos, dzm, half, fit_log, tp)
     if fit_log:  # parabola-on-F fallback where the Gaussian does not exist
         mu2, var2, amp2, ok2 = _three_point(volume, index, pos, 1 if half is not None else step, False)
         use2 = ~ok & ok2
@@ -1021,7 +1064,7 @@ def operator_degree(operator: str) -> float:
 def _finish(volume, z, index, *, interpolation, window, median, threshold_db, fill, guide, support, step,
             peak_floor_db=PEAK_FLOOR_DB, fit=None, end_prominence=END_PROMINENCE,
             bimodal_ratio=BIMODAL_RATIO, images=None, degree: float = 1.0,
-            halo_drift: float | None = HALO_DRIFT, images_to_ref=None) -> DepthResult:
+            halo_drift: float | None = HALO_DRIFT, images_to_ref=None, peak=None) -> DepthResult:
     """Shared tail of :func:`estimate_depth` and the quad-tree: fit, R, threshold, gates, fill."""
     p = volume.shape[0]
     zz = _check_z(z, p)
@@ -1032,7 +1075,7 @@ def _finish(volume, z, index, *, interpolation, window, median, threshold_db, fi
     amp_r = np.where(valid, amp, np.float32(0)).astype(np.float32)
     r = reliability(volume, centre, sig, amp_r, window=window)
     thr = _adaptive_threshold(r, valid, threshold_db)
-    peak = volume.max(axis=0)
+    peak = volume.max(axis=0) if peak is None else peak
     reliable = valid & (r >= thr)
     index = np.asarray(index)
     med = median_z(volume) if p >= 3 and (end_prominence is not None or bimodal_ratio is not None) else None
@@ -1172,8 +1215,8 @@ def estimate_depth(
     (``benchmarks/hdr_vs_plain.py`` prints the table over 3 seeds and operators).
     """
     v = _check_volume(volume)
-    index = np.argmax(v, axis=0).astype(np.int32)
-    return _finish(v, z, index, interpolation=interpolation, window=window, median=median,
+    index, peak = argmax_z(v)
+    return _finish(v, z, index, peak=peak, interpolation=interpolation, window=window, median=median,
                    threshold_db=threshold_db, fill=fill, guide=guide, support=support, step=step,
                    peak_floor_db=peak_floor_db, end_prominence=end_prominence, bimodal_ratio=bimodal_ratio,
                    images=images, degree=degree, halo_drift=halo_drift, images_to_ref=images_to_ref)
