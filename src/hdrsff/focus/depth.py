@@ -998,22 +998,31 @@ def halo(images, index, window: int = 9, *, drift: float = HALO_DRIFT, contrast:
     hi = np.full(idx.shape, -np.inf, np.float32)
     c = np.zeros(idx.shape, np.float32)
     sd = np.zeros(idx.shape, np.float32)
-    for k in range(p):
+
+    def stats(k):
+        """(window mean over the wider box, window sd) of slice k, on the output grid."""
         im = np.ascontiguousarray(g[k])
         m = cv2.blur(im, (side, side), borderType=cv2.BORDER_REFLECT)
+        mw = cv2.blur(im, (win, win), borderType=cv2.BORDER_REFLECT)
+        m2 = cv2.blur(cv2.multiply(im, im), (win, win), borderType=cv2.BORDER_REFLECT)
+        sdk = cv2.sqrt(np.maximum(cv2.subtract(m2, cv2.multiply(mw, mw)), np.float32(0)))
         if to_ref is not None:
             m = np.asarray(to_ref(k, m), np.float32)
-        np.minimum(lo, m, out=lo)
-        np.maximum(hi, m, out=hi)
-        at = idx == k
-        if at.any():
-            mw = cv2.blur(im, (win, win), borderType=cv2.BORDER_REFLECT)
-            m2 = cv2.blur(im * im, (win, win), borderType=cv2.BORDER_REFLECT)
-            sdk = np.sqrt(np.maximum(m2 - mw * mw, 0))
-            if to_ref is not None:
-                sdk = np.asarray(to_ref(k, sdk), np.float32)
-            c[at] = m[at]
-            sd[at] = sdk[at]
+            sdk = np.asarray(to_ref(k, sdk), np.float32)
+        return m, sdk
+
+    # the slices' statistics on threads (OpenCV releases the GIL), two at a time; folded in order
+    from .._threads import pmap, workers
+
+    nw = workers()
+    for k0 in range(0, p, nw):
+        ks = list(range(k0, min(p, k0 + nw)))
+        for k, (m, sdk) in zip(ks, pmap(stats, ks, nw)):
+            np.minimum(lo, m, out=lo)
+            np.maximum(hi, m, out=hi)
+            at = idx == k
+            np.copyto(c, m, where=at)
+            np.copyto(sd, sdk, where=at)
     rng = hi - lo
     return (np.minimum(c - lo, hi - c) > np.float32(drift) * rng) & (rng > np.float32(contrast) * sd)
 
