@@ -32,7 +32,6 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy import ndimage
 
 from .._threads import parallel
 
@@ -623,6 +622,8 @@ def _median(img: np.ndarray, size: int) -> np.ndarray:
         r = size // 2
         padded = cv2.copyMakeBorder(np.ascontiguousarray(img, np.float32), r, r, r, r, cv2.BORDER_REFLECT)
         return np.ascontiguousarray(cv2.medianBlur(padded, size)[r:-r, r:-r])
+    from scipy import ndimage  # wider medians only (not on the default path)
+
     return ndimage.median_filter(img, size=size, mode="reflect").astype(np.float32)
 
 

@@ -17,7 +17,6 @@ but need no per-pixel loop.  PyWavelets keeps float32 inputs in float32.
 from __future__ import annotations
 
 import numpy as np
-import pywt
 
 from ._filters import as_float, box_mean, local_var
 from .registry import register
@@ -30,12 +29,16 @@ MODE = "symmetric"
 
 def _rec(coeffs, shape) -> np.ndarray:
     """Single-level inverse of ``(cA, (cH, cV, cD))`` (``None`` = zero band), cropped to ``shape``."""
+    import pywt  # imported when a wavelet operator runs (0.15 s; not on the default path)
+
     r = pywt.idwt2(coeffs, WAVELET, mode=MODE)
     return np.ascontiguousarray(r[: shape[0], : shape[1]], dtype=np.float32)
 
 
 def _decompose(f: np.ndarray, levels: int):
     """``[(cA_1, details_1), ..., (cA_L, details_L)]`` and the array shapes of levels 0..L."""
+    import pywt
+
     out, shapes = [], [f.shape]
     ca = f
     for _ in range(int(levels)):
