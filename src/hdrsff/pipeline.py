@@ -88,43 +88,58 @@ def hdr_stage(stack, *, response=None, tonemap: str = DEFAULT_TONEMAP, response_
     brackets = [None] * P
     need_curve = not linear and response is None
     idx = _calibration_slices(P) if need_curve else []
-    if need_curve:
-        # the calibration slices first (spread over z), so that the others merge while they are decoded
-        with timer("read"):
-            from ._threads import pmap
-
-            for i, frames in zip(idx, pmap(stack.read_slice, idx, 4)):
-                brackets[i] = np.stack(frames)
-        with timer("calibrate"):
-            try:
-                response = calibrate([brackets[i] for i in idx], [exposures[i] for i in idx], method=response_method)
-            except ValueError as e:
-                raise HdrsffError(f"{stack.source}: camera response calibration failed: {e}") from None
-    if response is not None and response.channels not in (1, stack.channels):
-        raise HdrsffError(f"response curve has {response.channels} channels but the images have {stack.channels}")
-    H, W, C = stack.height, stack.width, stack.channels
-    shape = (P, H, W) if C == 1 else (P, H, W, C)
-    radiance = np.empty(shape, np.float32)
-    saturated = np.empty((P, H, W), bool)
     from concurrent.futures import ThreadPoolExecutor
 
     from ._threads import workers
 
-    def merge_one(k):
-        m = merge_bracket(brackets[k], exposures[k], response)
-        radiance[k] = m.radiance
-        saturated[k] = m.saturated
+    # the frames of the other slices are decoded in the background from the start (while the
+    # calibration, which is single-threaded, runs), then merged as they become available
+    reader = ThreadPoolExecutor(workers(), thread_name_prefix="hdrsff-read")
+    decoding: dict = {}
+    try:
+        if need_curve:
+            # the calibration slices first (spread over z)
+            with timer("read"):
+                from ._threads import pmap
 
-    # "merge" includes decoding the slices that were not read for the calibration: they overlap
-    with timer("merge"), ThreadPoolExecutor(workers()) as ex:  # NumPy / OpenCV release the GIL
-        futures = [ex.submit(merge_one, i) for i in idx]
+                for i, frames in zip(idx, pmap(stack.read_slice, idx, 4)):
+                    brackets[i] = np.stack(frames)
         rest = [k for k in range(P) if brackets[k] is None]
-        for k, frames in stack.iter_slices(indices=rest):
-            brackets[k] = np.stack(frames)
-            futures.append(ex.submit(merge_one, k))
-        for done, fut in enumerate(futures, 1):
-            fut.result()
-            progress("merging", done, P)
+        decoding.update({k: [reader.submit(stack.read, f) for f in stack.slices[k].frames] for k in rest})
+        if need_curve:
+            with timer("calibrate"):
+                try:
+                    response = calibrate([brackets[i] for i in idx], [exposures[i] for i in idx],
+                                         method=response_method)
+                except ValueError as e:
+                    raise HdrsffError(f"{stack.source}: camera response calibration failed: {e}") from None
+        if response is not None and response.channels not in (1, stack.channels):
+            raise HdrsffError(f"response curve has {response.channels} channels but the images have "
+                              f"{stack.channels}")
+        H, W, C = stack.height, stack.width, stack.channels
+        shape = (P, H, W) if C == 1 else (P, H, W, C)
+        radiance = np.empty(shape, np.float32)
+        saturated = np.empty((P, H, W), bool)
+
+        def merge_one(k):
+            m = merge_bracket(brackets[k], exposures[k], response)
+            radiance[k] = m.radiance
+            saturated[k] = m.saturated
+
+        # "merge" includes waiting for the decoding of the slices that were not read for the calibration
+        with timer("merge"), ThreadPoolExecutor(workers()) as ex:  # NumPy / OpenCV release the GIL
+            futures = [ex.submit(merge_one, i) for i in idx]
+            for k in rest:
+                brackets[k] = np.stack([fut.result() for fut in decoding.pop(k)])
+                futures.append(ex.submit(merge_one, k))
+            for done, fut in enumerate(futures, 1):
+                fut.result()
+                progress("merging", done, P)
+    finally:
+        for futs in decoding.values():
+            for fut in futs:
+                fut.cancel()
+        reader.shutdown(wait=True, cancel_futures=True)
     thumb = list(brackets[stack.reference_index])
     from .tonemap import get as get_tonemapper
 
