@@ -404,6 +404,24 @@ def _lexsort2(minor, major) -> np.ndarray:
     return p[np.argsort(mj, kind="stable")]
 
 
+def _rank_within_groups(var, group) -> np.ndarray:
+    """``np.lexsort((var, group))`` for non-negative float32 ``var`` and small non-negative integer
+    ``group``: one sort of the packed keys ``group | bits(var) | index`` (the bit pattern of a
+    non-negative float orders as the float; the index breaks ties as a stable sort does)."""
+    v = np.asarray(var, np.float32) + np.float32(0)  # -0.0 -> +0.0
+    g = np.asarray(group)
+    n = v.size
+    ib = max(1, int(n).bit_length())
+    gb = max(1, int(g.max()).bit_length()) if n else 1
+    if n == 0 or gb + 31 + ib > 64 or g.min() < 0 or not (v >= 0).all():
+        return _lexsort2(v, g)
+    key = g.astype(np.uint64) << np.uint64(31 + ib)
+    key |= v.view(np.uint32).astype(np.uint64) << np.uint64(ib)
+    key |= np.arange(n, dtype=np.uint64)
+    key.sort()
+    return (key & np.uint64((1 << ib) - 1)).astype(np.intp)
+
+
 def select_samples(images_by_slice, exposures_s, n_samples: int = 1000, seed: int = 0, *,
                    mask=None, window: int = 5, smooth_fraction: float = 0.5, return_positions: bool = False):
     """Pick pixels for Debevec's system: spread over the radiance range, spatially smooth, from all slices.
@@ -495,7 +513,7 @@ def select_samples(images_by_slice, exposures_s, n_samples: int = 1000, seed: in
     group = b * n_sl + slice_id
     quota = int(math.ceil(n_samples / n_bins / n_sl))
     # rank by local variance inside each (stratum, slice) group
-    order = _lexsort2(var, group)
+    order = _rank_within_groups(var, group)
     g_sorted = group[order]
     starts = np.searchsorted(g_sorted, g_sorted, side="left")
     rank = np.empty_like(order)
