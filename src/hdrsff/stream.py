@@ -277,10 +277,17 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
     -------
     hdrsff.pipeline.Reconstruction (``result`` holds the streaming estimates; ``alignment``
     the composed maps onto the reference grid).
+
+    Notes
+    -----
+    A pixel is reliable when its peak-to-mean ratio reaches ``_PEAK_RATIO_DB`` and (three slices
+    or more) the halo test of the batch depth estimation does not mark it
+    (:class:`hdrsff.focus.depth.HaloState`, folded as the slices arrive, its window statistics
+    registered like the focus maps); unreliable pixels are refilled as in the batch.
     """
     from .align import MODELS, Alignment, PairRegistrar, coverage_mask, unwarp_slice, warp_slice
     from .focus import focus_volume, get_operator
-    from .focus.depth import (EDGE_SIGMA_RANGE, POINT_OPERATORS, DepthResult, aggregate_slice,
+    from .focus.depth import (EDGE_SIGMA_RANGE, POINT_OPERATORS, DepthResult, HaloState, aggregate_slice,
                               fill_unreliable, index_to_z)
     from .merge import merge_bracket
     from .pipeline import Reconstruction, _Timer
@@ -304,6 +311,7 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
     r = window // 2
 
     state = StreamingDepth()
+    halo_state = HaloState(window)  # the batch depth's halo gate, folded slice by slice
     arrived: list = []
     maps: list[np.ndarray] = []  # slice-0 grid -> slice k
     pairs: list[dict] = []
@@ -320,13 +328,17 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
         with timer("focus"):
             f = focus_volume(focus_img[None], op.name, pw)[0]
             f = aggregate_slice(f, focus_img, r, inv) if r > 0 else f
+            hm, hs = halo_state.statistics(focus_img)  # the halo test's window statistics, own grid
         with timer("align"):
             if align and k > 0:
                 f = warp_slice(f, maps[k], shape, interpolation=cv2.INTER_LINEAR, clip=False)
+                hm = warp_slice(hm, maps[k], shape, interpolation=cv2.INTER_LINEAR, clip=False)
+                hs = warp_slice(hs, maps[k], shape, interpolation=cv2.INTER_LINEAR, clip=False)
                 display = warp_slice(display, maps[k], shape, interpolation=cv2.INTER_CUBIC)
         with timer("depth"):
             was_prev = state.index == k - 1 if k > 0 else None
             new = state.push(f, arrived[k].z_um)
+            halo_state.fold(hm, hs, new)
             d3 = display if display.ndim == 3 else display[..., None]
             if k == 0:
                 disp_best = d3.copy()
@@ -454,6 +466,8 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
         aif = np.where(t >= 0, disp_best * (1 - t) + disp_after * t, disp_best * (1 + t) - disp_before * t)
         aif = np.clip(aif, 0, 1).astype(np.float32)
         reliable = rel >= np.float32(_PEAK_RATIO_DB)
+        if P >= 3:  # peaks that are a brighter neighbour's defocused edge (hdrsff.focus.depth.halo)
+            reliable &= ~halo_state.result()
         depth0 = index_to_z(sub, z)  # the fractional index runs along the arrival order
         guide = disp_best.mean(axis=-1)
         depth0 = fill_unreliable(depth0, reliable, guide)

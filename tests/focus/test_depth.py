@@ -425,6 +425,23 @@ def test_halo_of_unregistered_slices_from_their_own_grids():
     assert ref[inner].mean() > 0.05  # the test does mark pixels here
 
 
+def test_halo_state_folded_as_slices_arrive_equals_the_batch_test():
+    """The streaming reconstruction folds the halo test slice by slice with the masks of its running
+    maximum (``StreamingDepth.push``): the same test as on the whole stack."""
+    from hdrsff.stream import StreamingDepth
+
+    images, z, height, bright = _halo_scene()
+    vol = D.edge_aware_volume(images, "TENG", 9)
+    state, hs = StreamingDepth(), D.HaloState(9)
+    for k in range(len(z)):
+        moved = state.push(vol[k], float(z[k]))
+        hs.fold(*hs.statistics(images[k]), moved)
+    np.testing.assert_array_equal(state.index, np.argmax(vol, axis=0))
+    ref = D.halo(images, np.argmax(vol, axis=0), 9)
+    np.testing.assert_array_equal(hs.result(), ref)
+    assert ref[~bright].mean() > 0.2
+
+
 def test_operator_degree_is_the_homogeneity_of_the_operator():
     from hdrsff.focus import focus_volume
 

@@ -992,21 +992,11 @@ def halo(images, index, window: int = 9, *, drift: float = HALO_DRIFT, contrast:
     idx = np.asarray(index)
     if g.ndim != 3 or idx.shape != g.shape[1:]:
         raise ValueError(f"images {g.shape} must be (P, H, W) with index {idx.shape} = (H, W)")
-    win = max(1, int(window))
-    side = win + max(0, int(margin))
     p = g.shape[0]
-    lo = np.full(idx.shape, np.inf, np.float32)
-    hi = np.full(idx.shape, -np.inf, np.float32)
-    c = np.zeros(idx.shape, np.float32)
-    sd = np.zeros(idx.shape, np.float32)
+    state = HaloState(window, drift=drift, contrast=contrast, margin=margin)
 
     def stats(k):
-        """(window mean over the wider box, window sd) of slice k, on the output grid."""
-        im = np.ascontiguousarray(g[k])
-        m = cv2.blur(im, (side, side), borderType=cv2.BORDER_REFLECT)
-        mw = cv2.blur(im, (win, win), borderType=cv2.BORDER_REFLECT)
-        m2 = cv2.blur(cv2.multiply(im, im), (win, win), borderType=cv2.BORDER_REFLECT)
-        sdk = cv2.sqrt(np.maximum(cv2.subtract(m2, cv2.multiply(mw, mw)), np.float32(0)))
+        m, sdk = state.statistics(g[k])
         if to_ref is not None:
             m = np.asarray(to_ref(k, m), np.float32)
             sdk = np.asarray(to_ref(k, sdk), np.float32)
@@ -1019,13 +1009,49 @@ def halo(images, index, window: int = 9, *, drift: float = HALO_DRIFT, contrast:
     for k0 in range(0, p, nw):
         ks = list(range(k0, min(p, k0 + nw)))
         for k, (m, sdk) in zip(ks, pmap(stats, ks, nw)):
-            np.minimum(lo, m, out=lo)
-            np.maximum(hi, m, out=hi)
-            at = idx == k
-            np.copyto(c, m, where=at)
-            np.copyto(sd, sdk, where=at)
-    rng = hi - lo
-    return (np.minimum(c - lo, hi - c) > np.float32(drift) * rng) & (rng > np.float32(contrast) * sd)
+            state.fold(m, sdk, idx == k)
+    return state.result()
+
+
+class HaloState:
+    """The running state of :func:`halo` over slices that arrive one at a time (four maps).
+
+    ``statistics(image)`` gives a slice's window mean (over the wider box) and window standard
+    deviation; ``fold(mean, sd, at_peak)`` adds them (``at_peak``: the pixels whose peak is now
+    this slice, e.g. :meth:`hdrsff.stream.StreamingDepth.push`'s mask); ``result()`` is the test.
+    """
+
+    def __init__(self, window: int = 9, *, drift: float = HALO_DRIFT, contrast: float = HALO_CONTRAST,
+                 margin: int = HALO_MARGIN):
+        self.win = max(1, int(window))
+        self.side = self.win + max(0, int(margin))
+        self.drift, self.contrast = float(drift), float(contrast)
+        self.lo = self.hi = self.c = self.sd = None
+
+    def statistics(self, image) -> tuple[np.ndarray, np.ndarray]:
+        im = np.ascontiguousarray(image, dtype=np.float32)
+        side, win = self.side, self.win
+        m = cv2.blur(im, (side, side), borderType=cv2.BORDER_REFLECT)
+        mw = cv2.blur(im, (win, win), borderType=cv2.BORDER_REFLECT)
+        m2 = cv2.blur(cv2.multiply(im, im), (win, win), borderType=cv2.BORDER_REFLECT)
+        return m, cv2.sqrt(np.maximum(cv2.subtract(m2, cv2.multiply(mw, mw)), np.float32(0)))
+
+    def fold(self, mean, sd, at_peak) -> None:
+        if self.lo is None:
+            shape = mean.shape
+            self.lo = np.full(shape, np.inf, np.float32)
+            self.hi = np.full(shape, -np.inf, np.float32)
+            self.c = np.zeros(shape, np.float32)
+            self.sd = np.zeros(shape, np.float32)
+        np.minimum(self.lo, mean, out=self.lo)
+        np.maximum(self.hi, mean, out=self.hi)
+        np.copyto(self.c, mean, where=at_peak)
+        np.copyto(self.sd, sd, where=at_peak)
+
+    def result(self) -> np.ndarray:
+        rng = self.hi - self.lo
+        return (np.minimum(self.c - self.lo, self.hi - self.c) > np.float32(self.drift) * rng) & \
+            (rng > np.float32(self.contrast) * self.sd)
 
 
 _DEGREES: dict[str, float] = {}
