@@ -885,22 +885,37 @@ def bimodal(volume, index=None, ratio: float = BIMODAL_RATIO, separation: int = 
 
 def _bimodal_rows(v, idx, med, ratio, separation):
     p = v.shape[0]
-    v = v - med[None]
-    peak = _take(v, idx)
-    k = np.arange(p, dtype=np.intp)[:, None, None]
-    locmax = np.empty(v.shape, bool)
-    locmax[1:-1] = (v[1:-1] >= v[:-2]) & (v[1:-1] >= v[2:])
-    locmax[0] = v[0] >= v[1]
-    locmax[-1] = v[-1] >= v[-2]
-    cand = locmax & (np.abs(k - idx[None]) >= int(separation)) & (v >= np.float32(ratio) * peak[None])
-    cand &= (peak > 0)[None]  # a flat curve has no peak to compare with (R = 0 catches it)
-    some = cand.any(axis=0)
+    peak = _take(v, idx) - med  # G_k, the height of the peak above the floor
+    thr = np.float32(ratio) * peak
+    sep = int(separation)
+    idx32 = idx.astype(np.int32, copy=False)
+    # pass 1, slice by slice (no (P, H, W) temporaries): which curves have a candidate second maximum,
+    # a local maximum of G >= ratio * G_k at least `sep` slices from the argmax
+    some = np.zeros(v.shape[1:], bool)
+    g_prev, g = None, v[0] - med
+    for j in range(p):
+        g_next = v[j + 1] - med if j + 1 < p else None
+        c = np.ones(g.shape, bool) if g_prev is None else (g >= g_prev)
+        if g_next is not None:
+            c &= g >= g_next
+        c &= g >= thr
+        c &= (idx32 <= j - sep) | (idx32 >= j + sep)
+        some |= c
+        g_prev, g = g, g_next
+    some &= peak > 0  # a flat curve has no peak to compare with (R = 0 catches it)
     out = np.zeros(v.shape[1:], bool)
     if not some.any():
         return out
-    # only the pixels with a candidate: their curves as (P, N) columns
-    vc, ic, cc = v[:, some], idx[some][None], cand[:, some]
+    # pass 2 on those curves only, as (P, N) columns: the candidates and the dip between the maxima
+    k = np.arange(p, dtype=np.intp)[:, None, None]
+    vc = v[:, some] - med[some][None]
+    ic = idx[some][None]
     kc = k[:, :, 0]
+    locmax = np.empty(vc.shape, bool)
+    locmax[1:-1] = (vc[1:-1] >= vc[:-2]) & (vc[1:-1] >= vc[2:])
+    locmax[0] = vc[0] >= vc[1]
+    locmax[-1] = vc[-1] >= vc[-2]
+    cc = locmax & (np.abs(kc - ic) >= sep) & (vc >= thr[some][None])
     inf = np.float32(np.inf)
     # running minimum of F from the argmax outwards (up and down the stack)
     up = np.minimum.accumulate(np.where(kc >= ic, vc, inf), axis=0)
