@@ -128,6 +128,9 @@ def test_align_if_moving_skips_a_still_stack_and_aligns_a_small_drift():
     assert a1 is not None and abs(motion1 - moving) <= 0.1, (motion1, moving)
     assert max_corner_error(a1, maps) <= TOL_PX
     assert a1.working_scale == 1.0  # the full alignment (max_size 512), not the probe
+    from hdrsff.pipeline import ALIGN_STILL_PX
+
+    assert ALIGN_STILL_PX == al.STILL_PX  # the pipeline's default is this tolerance
     # always align when asked: the same maps as estimate_alignment
     a2, _ = al.align_if_moving(still, still_px=None)
     np.testing.assert_allclose(a2.matrices, estimate_alignment(still).matrices, atol=1e-9)

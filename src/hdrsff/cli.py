@@ -47,7 +47,7 @@ def reconstruct(
     segment: bool = typer.Option(True, "--segment/--no-segment", help="Segment the specimen (mask.png)."),
     grabcut: bool = typer.Option(False, "--grabcut", help="Refine the specimen mask with GrabCut."),
     align_model: str = typer.Option("similarity", "--align-model", help="translation | scale | similarity | affine."),
-    align_still_px: Optional[float] = typer.Option(0.2, "--align-still-px", help="A stack that moves by no more than this many pixels (a quick registration at 256 px) is not resampled; 0 = always align."),
+    align_still_px: Optional[float] = typer.Option(None, "--align-still-px", help="A stack that a quick registration (at 256 px) finds moving by no more than this many pixels is not resampled (default 0.2); 0 = always align."),
     tonemap: str = typer.Option("local", "--tonemap", help="Tone mapper for HDR brackets (see `hdrsff tonemappers`)."),
     response: Optional[Path] = typer.Option(None, "--response", help="Saved response curve CSV (skip calibration)."),
     response_method: str = typer.Option("debevec", "--response-method", help="debevec | robertson | mitsunaga."),
@@ -102,7 +102,7 @@ def reconstruct(
                 stack, focus=focus, window=window, method=method, aggregation=aggregation,
                 interpolation=interpolation, median=median, threshold_db=threshold_db, z_step=z_step, pattern=glob,
                 bracket=bracket, align=align, align_model=align_model, segment=segment, grabcut=grabcut,
-                align_still_px=align_still_px if align_still_px else None,
+                **({} if align_still_px is None else {"align_still_px": align_still_px or None}),
                 tonemap=tonemap, response=response, response_method=response_method, progress=progress,
             )
         bar.update(task, description="writing")

@@ -177,6 +177,11 @@ def hdr_stage(stack, *, response=None, tonemap: str = DEFAULT_TONEMAP, response_
     return HdrStage(radiance, display, saturated, response, exposures, thumb, focus, alignment)
 
 
+ALIGN_STILL_PX = 0.2
+"""Default ``align_still_px`` of :func:`reconstruct` (the tolerance of :func:`hdrsff.align.align_if_moving`;
+``hdrsff.align.STILL_PX`` is the same number, kept here so that importing the pipeline does not import
+the alignment)."""
+
 _LANCZOS = 4  # cv2.INTER_LANCZOS4 (cv2 is imported lazily by the stages that need it).  The FS-LTMO base
 # keeps its edges (guided filter), and resampling it bilinearly twice leaves a phase-dependent
 # ridge in the detail layer at every edge, which SFF measures: screw, seed 2, drift 10 px +
@@ -333,7 +338,7 @@ def reconstruct(
     tonemap: str = DEFAULT_TONEMAP,
     align: bool = True,
     align_model: str = "similarity",
-    align_still_px: float | None = 0.2,
+    align_still_px: float | None = ALIGN_STILL_PX,
     segment: bool = True,
     grabcut: bool = False,
     response: "Response | str | Path | None" = None,
