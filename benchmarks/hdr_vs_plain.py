@@ -4,7 +4,8 @@ Issue 3, "Must show" (a)-(c).  For every specimen (screw, letter, chip, dome) an
 simulator (:mod:`hdrsff.simulate`, defaults: 512 x 384, 14 slices) records the same scene twice:
 with the default 5-exposure bracket at every slice and with one auto-exposed frame per slice
 (``mode="auto"``).  Three focus stacks are built and measured by the *same* SFF back end
-(focus operator, W = 9, :func:`hdrsff.focus.depth.estimate_depth` at its defaults):
+(focus operator, W = 9, :func:`hdrsff.focus.depth.estimate_depth` as :func:`hdrsff.reconstruct` calls
+it: the focus images for the halo gate, the operator's degree for the peak floor):
 
 * ``HDR``   -- ours: Debevec calibration on 6 slices (:func:`hdrsff.response.calibrate`, as
   :func:`hdrsff.pipeline.hdr_stage`), noise-optimal merge (:func:`hdrsff.merge.merge_bracket`),
@@ -43,7 +44,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 
 from hdrsff.focus import focus_volume  # noqa: E402
-from hdrsff.focus.depth import edge_aware_volume, estimate_depth  # noqa: E402
+from hdrsff.focus.depth import edge_aware_volume, estimate_depth, operator_degree  # noqa: E402
 from hdrsff.merge import merge_bracket  # noqa: E402
 from hdrsff.pipeline import DEFAULT_FOCUS, DEFAULT_WINDOW, _calibration_slices  # noqa: E402
 from hdrsff.response import calibrate  # noqa: E402
@@ -93,12 +94,13 @@ def naive_images(rad: np.ndarray, tonemap: str) -> np.ndarray:
 
 
 def depth_map(images, z, op=DEFAULT_FOCUS, window=DEFAULT_WINDOW, aggregation="edge"):
-    """The common SFF back end: focus volume (edge-aware or box), then estimate_depth at defaults."""
+    """The common SFF back end: focus volume (edge-aware or box), then estimate_depth as the pipeline calls it."""
     if aggregation == "edge":
         vol = edge_aware_volume(images, op, window)
     else:
         vol = focus_volume(images, op, window)
-    return estimate_depth(vol, z, window=window, guide=images[len(images) // 2])
+    return estimate_depth(vol, z, window=window, guide=images[len(images) // 2], images=images,
+                          degree=operator_degree(op))
 
 
 def rmse_slices(depth, acq, mask=None) -> float:
