@@ -431,13 +431,17 @@ def _fit(volume: np.ndarray, index, method: str, z, support, step):
                                                                                              fit_log)
     else:
         mu, var, amp, ok = _adaptive_fit(volume, index, pos, dzm, half, fit_log, tp)
-    if fit_log:  # parabola-on-F fallback where the Gaussian does not exist
-        mu2, var2, amp2, ok2 = _three_point(volume, index, pos, 1 if half is not None else step, False)
-        use2 = ~ok & ok2
-        mu = np.where(use2, mu2, mu)
-        var = np.where(use2, var2, var)
-        amp = np.where(use2, amp2, amp)
-        ok = ok | ok2
+    if fit_log:  # parabola-on-F fallback where the Gaussian does not exist (on those curves only)
+        bad = ~ok
+        if bad.any():
+            cols = volume[:, bad][:, :, None]
+            mu2, var2, amp2, ok2 = (a[:, 0] for a in _three_point(cols, index[bad][:, None], pos,
+                                                                   1 if half is not None else step, False))
+            mu, var, amp, ok = (np.array(a, copy=True) for a in (mu, var, amp, ok))
+            use2 = np.zeros(ok.shape, bool)
+            use2[bad] = ok2
+            mu[use2], var[use2], amp[use2] = mu2[ok2], var2[ok2], amp2[ok2]
+            ok |= use2
     if fit_log:
         mu, var, amp, ok = _end_fit(volume, index, pos, dzm, f0, mu, var, amp, ok, tp)
     if z is None:
