@@ -225,3 +225,21 @@ def test_save_radiance_and_tonemapped_of_a_drifting_colour_stack(tmp_path):
     ref = lum[rec.stack.reference_index].ravel()
     for k in (1, 3):
         assert np.corrcoef(lum[k].ravel(), ref)[0, 1] > np.corrcoef(raw[k].ravel(), ref)[0, 1]
+
+
+def test_keep_radiance_false_frees_it_and_changes_nothing_else(tmp_path):
+    """``keep_radiance=False`` (the CLI without --save-radiance): the radiance is dropped after the
+    tone mapping, every result is the same, and asking to save it then is a clear error."""
+    from hdrsff.errors import HdrsffError
+    from hdrsff.pipeline import write_outputs
+    from hdrsff.simulate.acquire import simulate, write_acquisition
+
+    acq = simulate("letter", height=64, width=80, n_slices=5, seed=2)
+    write_acquisition(acq, tmp_path / "a")
+    kept = hdrsff.reconstruct(tmp_path / "a" / "manifest.csv")
+    freed = hdrsff.reconstruct(tmp_path / "a" / "manifest.csv", keep_radiance=False)
+    assert kept.hdr.radiance is not None and freed.hdr.radiance is None
+    for name in ("depth", "reliability", "mask", "all_in_focus"):
+        np.testing.assert_array_equal(getattr(kept, name), getattr(freed, name))
+    with pytest.raises(HdrsffError, match="keep_radiance"):
+        write_outputs(freed, tmp_path / "o", save_radiance=True, report=False, mesh=False)

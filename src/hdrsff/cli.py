@@ -104,6 +104,7 @@ def reconstruct(
                 bracket=bracket, align=align, align_model=align_model, segment=segment, grabcut=grabcut,
                 **({} if align_still_px is None else {"align_still_px": align_still_px or None}),
                 tonemap=tonemap, response=response, response_method=response_method, progress=progress,
+                keep_radiance=save_radiance,
             )
         bar.update(task, description="writing")
         if mesh_format not in ("ply", "stl", "obj"):

@@ -344,6 +344,7 @@ def reconstruct(
     response: "Response | str | Path | None" = None,
     response_method: str = "debevec",
     progress: Callable[[str, int, int], None] | None = None,
+    keep_radiance: bool = True,
 ) -> Reconstruction:
     """Reconstruct depth, reliability and the all-in-focus image from a focal stack.
 
@@ -404,6 +405,10 @@ def reconstruct(
         Calibration method when no response is given.
     progress : callable(stage, done, total), optional
         Called as slices are processed.
+    keep_radiance : bool
+        Keep the merged radiance in ``result.hdr.radiance`` (for :func:`write_outputs`'s
+        ``save_radiance``); False frees it once it is tone-mapped (one float32 stack less at the
+        peak memory; ``hdr.radiance`` is then None).
     """
     if aggregation not in AGGREGATIONS:
         raise HdrsffError(f"unknown aggregation {aggregation!r}; choose one of {', '.join(AGGREGATIONS)}")
@@ -459,6 +464,8 @@ def reconstruct(
     fs = load_focus_stack(stack, tonemap=tonemap, response=response, response_method=response_method,
                           progress=progress, timer=timer, register=register_radiance if register else None)
     grey, colour, hdr = fs.grey, fs.colour, fs.hdr
+    if hdr is not None and not keep_radiance:
+        hdr.radiance = None  # merged, registered and tone-mapped: nothing below needs it
     alignment = hdr.alignment if hdr is not None else None
     if align and P > 1 and hdr is None:
         with timer("align"):
@@ -596,6 +603,8 @@ def _write_hdr_extras(rec: Reconstruction, out: Path, save_radiance: bool, save_
     if hdr is None:
         return paths
     if save_radiance:
+        if hdr.radiance is None:
+            raise HdrsffError("save_radiance: the radiance was not kept (reconstruct(..., keep_radiance=True))")
         paths["radiance"] = out / "radiance.tiff"
         if hdr.alignment is not None:  # hdr.radiance is on each slice's own grid
             from .align import apply_alignment

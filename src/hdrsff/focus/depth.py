@@ -910,22 +910,31 @@ def _bimodal_rows(v, idx, med, ratio, separation):
     out = np.zeros(v.shape[1:], bool)
     if not some.any():
         return out
-    # pass 2 on those curves only, as (P, N) columns: the candidates and the dip between the maxima
-    k = np.arange(p, dtype=np.intp)[:, None, None]
-    vc = v[:, some] - med[some][None]
-    ic = idx[some][None]
-    kc = k[:, :, 0]
-    locmax = np.empty(vc.shape, bool)
-    locmax[1:-1] = (vc[1:-1] >= vc[:-2]) & (vc[1:-1] >= vc[2:])
-    locmax[0] = vc[0] >= vc[1]
-    locmax[-1] = vc[-1] >= vc[-2]
-    cc = locmax & (np.abs(kc - ic) >= sep) & (vc >= thr[some][None])
+    # pass 2 on those curves only, as (P, N) columns in chunks (bounded temporaries): the candidates
+    # and the dip between the maxima
+    cols = np.flatnonzero(some)
+    hit = np.zeros(cols.size, bool)
+    kc = np.arange(p, dtype=np.int32)[:, None]
     inf = np.float32(np.inf)
-    # running minimum of F from the argmax outwards (up and down the stack)
-    up = np.minimum.accumulate(np.where(kc >= ic, vc, inf), axis=0)
-    down = np.minimum.accumulate(np.where(kc <= ic, vc, inf)[::-1], axis=0)[::-1]
-    dip = np.where(kc >= ic, up, down)
-    out[some] = (cc & (dip <= np.float32(0.8) * vc)).any(axis=0)
+    vflat, mflat = v.reshape(p, -1), med.reshape(-1)
+    tflat, iflat = thr.reshape(-1), idx32.reshape(-1)
+    step = 1 << 15
+    for c0 in range(0, cols.size, step):
+        cs = cols[c0:c0 + step]
+        vc = vflat[:, cs] - mflat[cs][None]
+        ic = iflat[cs][None]
+        locmax = np.empty(vc.shape, bool)
+        locmax[1:-1] = (vc[1:-1] >= vc[:-2]) & (vc[1:-1] >= vc[2:])
+        locmax[0] = vc[0] >= vc[1]
+        locmax[-1] = vc[-1] >= vc[-2]
+        cc = locmax & (np.abs(kc - ic) >= sep) & (vc >= tflat[cs][None])
+        # running minimum of F from the argmax outwards (up and down the stack)
+        above = kc >= ic
+        up = np.minimum.accumulate(np.where(above, vc, inf), axis=0)
+        down = np.minimum.accumulate(np.where(kc <= ic, vc, inf)[::-1], axis=0)[::-1]
+        dip = np.where(above, up, down)
+        hit[c0:c0 + step] = (cc & (dip <= np.float32(0.8) * vc)).any(axis=0)
+    out.reshape(-1)[cols] = hit
     return out
 
 
@@ -1286,7 +1295,8 @@ EDGE_SIGMA_RANGE = 0.1
 [0, 1]; 0.1 is 0.4 decades of the log encoding of :func:`hdrsff.tonemap.local.sff_stack`)."""
 
 
-def aggregate_focus(point_volume, images, window: int = 9, *, sigma_range: float = EDGE_SIGMA_RANGE) -> np.ndarray:
+def aggregate_focus(point_volume, images, window: int = 9, *, sigma_range: float = EDGE_SIGMA_RANGE,
+                    out=None) -> np.ndarray:
     """Edge-aware W x W aggregation of a point focus measure (adaptive support weights).
 
     ``F[p, x] = sum_o w_p(x, x+o) f[p, x+o] / sum_o w_p(x, x+o)`` over the ``W x W`` offsets ``o``,
@@ -1315,6 +1325,9 @@ def aggregate_focus(point_volume, images, window: int = 9, *, sigma_range: float
         Side of the aggregation window (odd), pixels.
     sigma_range : float
         Range sigma in image units.
+    out : (P, H, W) float32 array, optional
+        Where to write the result; may be ``point_volume`` itself (each slice is read into a padded
+        copy before its result is written).
 
     Returns
     -------
@@ -1334,7 +1347,10 @@ def aggregate_focus(point_volume, images, window: int = 9, *, sigma_range: float
     if r == 0:
         return f.copy()
     inv = -0.5 / float(sigma_range) ** 2
-    out = np.empty_like(f)
+    if out is None:
+        out = np.empty_like(f)
+    elif out.shape != f.shape or out.dtype != np.float32:
+        raise ValueError(f"out must be a float32 array of shape {f.shape}")
 
     def one(k):
         out[k] = aggregate_slice(f[k], g[k], r, inv)
@@ -1443,4 +1459,4 @@ def edge_aware_volume(images, operator: str = "SML", window: int = 9, *, sigma_r
     if point_window is None:
         point_window = 1 if get_operator(operator).name in POINT_OPERATORS else 3
     f = focus_volume(g, operator, int(point_window))
-    return aggregate_focus(f, g, window, sigma_range=sigma_range)
+    return aggregate_focus(f, g, window, sigma_range=sigma_range, out=f)  # f is ours: aggregated in place

@@ -457,16 +457,17 @@ def local_outputs(radiance, *, decades: float = SFF_DECADES, to_ref=None, to_nat
     del dec  # the per-slice base b is not needed any more
     # Per slice, from l' = log10 Y (<= 0): focus = clip(1 + l'/D, 0, 1) is log_encode(Y) without the
     # exp / log10 round trip, display = Y^(1/gamma) = 10^(l'/gamma) (grey) -- one exp per pixel.
-    focus = np.empty(l.shape, np.float32)
-    display = np.empty(rad.shape, np.float32)
+    # Both are written over the layers they come from (each slice's l and b~ are read once, first):
+    # focus into l, the grey display into b~ -- two stacks less at the operator's peak memory.
+    focus = l
+    display = bz if not colour else np.empty(rad.shape, np.float32)
     ln10 = math.log(10.0)
 
     def one(k):
         x = log_output(l[k], bz[k], st.p_hi, st.compression, detail_gain)
-        f = x * np.float32(1.0 / float(decades))
+        f = np.multiply(x, np.float32(1.0 / float(decades)), out=focus[k])
         f += np.float32(1.0)
         np.maximum(f, 0.0, out=f)  # and <= 1 since l' <= 0
-        focus[k] = f
         if colour:
             x *= np.float32(ln10)
             y = np.exp(x, out=x)
