@@ -57,6 +57,7 @@ import datetime as _dt
 import html
 import json
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -252,6 +253,7 @@ def _encode_png(a: np.ndarray) -> str:
 
 
 _PENDING: "contextvars.ContextVar[list | None]" = contextvars.ContextVar("hdrsff_report_png", default=None)
+_TOKEN = re.compile("\x00png(\\d+)\x00")
 
 
 def _png_uri(img: np.ndarray) -> str:
@@ -286,17 +288,13 @@ def _encoded(render, *args) -> str:
             page = render(*args)
         finally:
             _PENDING.reset(reset)
-        if not jobs:
-            return page
-        if page.count("\x00") != 2 * len(jobs):  # a NUL of the caller's text (a title): replace one by one
-            for token, fut in jobs:
-                page = page.replace(token, fut.result(), 1)
-            return page
-        uri = {token.strip("\x00"): fut.result() for token, fut in jobs}
-        pieces = page.split("\x00")  # one pass over the page: odd pieces are the placeholders' names
-        for i in range(1, len(pieces), 2):
-            pieces[i] = uri[pieces[i]]
-    return "".join(pieces)
+        uri = [fut.result() for _, fut in jobs]
+    # one pass over the page; a placeholder's number indexes the pictures
+    def picture(m):
+        i = int(m.group(1))
+        return uri[i] if i < len(uri) else m.group(0)
+
+    return _TOKEN.sub(picture, page) if uri else page
 
 
 def _fmt(x, digits: int = 4) -> str:
@@ -542,7 +540,6 @@ def _template() -> dict:
     """plotly's "plotly_white" template as a plain dict (read from plotly's package data; the
     figures below are plain dicts handed to plotly.js, so plotly.py's template names do not apply)."""
     if not _TEMPLATE:
-        import json
         import os
 
         import plotly
