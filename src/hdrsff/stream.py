@@ -283,7 +283,9 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
     A pixel is reliable when its peak-to-mean ratio reaches ``_PEAK_RATIO_DB`` and (three slices
     or more) the halo test of the batch depth estimation does not mark it
     (:class:`hdrsff.focus.depth.HaloState`, folded as the slices arrive, its window statistics
-    registered like the focus maps); unreliable pixels are refilled as in the batch.
+    registered like the focus maps); unreliable pixels are refilled as in the batch.  The batch's
+    re-pick of halo peaks (:func:`hdrsff.focus.depth.halo_repick`) is not done: it needs the whole
+    focus curve and the window means of every slice, which the running state does not keep.
     """
     from .align import MODELS, Alignment, PairRegistrar, coverage_mask, unwarp_slice, warp_slice
     from .focus import focus_volume, get_operator

@@ -442,6 +442,70 @@ def test_halo_state_folded_as_slices_arrive_equals_the_batch_test():
     assert ref[~bright].mean() > 0.2
 
 
+def test_fill_soft_pixels_decide_only_holes_no_reliable_pixel_reaches():
+    """``soft`` pixels (weak estimates) enter the push-pull with a small confidence: in a hole with
+    only soft pixels the fill follows them; where reliable pixels are dense they are outvoted."""
+    h, w = 64, 96
+    rel = np.zeros((h, w), bool)
+    rel[:, :32] = True  # reliable at depth 5 on the left third
+    depth = np.full((h, w), 5.0, np.float32)
+    soft = np.zeros((h, w), bool)
+    soft[::4, 40::4] = True  # sparse weak estimates at depth 0 in the rest
+    depth[soft] = 0.0
+    soft[10, 10] = True  # a soft pixel inside the reliable area is ignored
+    plain = fill_unreliable(depth, rel)
+    got = fill_unreliable(depth, rel, soft=soft, soft_weight=0.1)
+    assert np.abs(plain[:, 60:] - 5).max() < 1e-4  # without them the hole takes the left's depth
+    assert np.abs(got[:, 60:]).max() < 0.05  # with them, their depth
+    np.testing.assert_array_equal(got[rel], depth[rel])  # reliable pixels are kept exactly
+    # among reliable pixels a soft one hardly moves its neighbourhood
+    rel2 = np.ones((h, w), bool)
+    rel2[::2, ::2] = False
+    soft2 = np.zeros((h, w), bool)
+    soft2[30, 30] = True
+    d2 = np.where(soft2, np.float32(0), np.float32(5))
+    got2 = fill_unreliable(d2, rel2, soft=soft2, soft_weight=0.1)
+    assert got2[30, 30] > 4.0 and np.abs(got2[~soft2] - 5).max() < 0.05
+
+
+@pytest.fixture(scope="module")
+def chip_small():
+    """The simulated chip (black mould beside copper fingers and a die 3 decades brighter) at
+    256 x 192, HDR focus images of the default tone mapper, as the experiments make them."""
+    import tempfile
+
+    from hdrsff import experiments as ex
+    from hdrsff.pipeline import load_focus_stack
+
+    with tempfile.TemporaryDirectory() as td:
+        t = ex.acquire("chip", 0, ex.Settings(width=256, height=192), td)
+        grey = load_focus_stack(t.hdr_stack).grey
+    return grey, t
+
+
+@pytest.mark.parametrize("operator", ["GRA3", "HISR", "SFIL"])
+def test_halo_repick_finds_the_mould_under_the_fingers_halo(chip_small, operator):
+    """On the mould between the copper fingers the halo of the fingers dominates the whole focus
+    curve of GRA3, HISR and SFIL; the gate rejects those peaks and the fill would take the fingers'
+    depth.  The re-pick finds the mould's own weaker peak: nearly every re-picked pixel is within a
+    slice of the truth, and the depth RMSE falls by more than a quarter."""
+    from hdrsff.pipeline import focus_volume_of
+
+    grey, t = chip_small
+    vol = focus_volume_of(grey, operator, 9)
+    kw = dict(window=9, guide=grey[t.hdr_stack.reference_index], images=grey, degree=D.operator_degree(operator))
+    off = estimate_depth(vol, t.z_um, repick_drift=None, **kw)
+    on = estimate_depth(vol, t.z_um, **kw)
+    assert off.repicked is None and on.repicked is not None
+    np.testing.assert_array_equal(on.reliable, off.reliable)  # the re-picked are not called reliable
+    rp = on.repicked
+    assert rp.mean() > 0.03
+    truth = z_to_index(t.truth, on.z)
+    assert (np.abs(on.subslice - truth)[rp] <= 1).mean() > 0.95
+    rmse = lambda r: float(np.sqrt(np.mean((r.depth - t.truth) ** 2)))  # noqa: E731
+    assert rmse(on) < 0.75 * rmse(off)
+
+
 def test_operator_degree_is_the_homogeneity_of_the_operator():
     from hdrsff.focus import focus_volume
 

@@ -86,6 +86,10 @@ class DepthResult:
         The slice positions the depth refers to (lets fusion map ``depth`` back to slices).
     threshold_db : float
         The reliability threshold that was applied.
+    repicked : bool (H, W) or None
+        Pixels whose halo peak was replaced by their strongest non-halo peak (:func:`halo_repick`);
+        they enter the fill with the confidence :data:`REPICK_WEIGHT` and are not in ``reliable``.
+        ``None`` when the test did not run.
     """
 
     depth: np.ndarray
@@ -97,6 +101,7 @@ class DepthResult:
     sigma: np.ndarray
     z: np.ndarray | None = None
     threshold_db: float = DEFAULT_THRESHOLD_DB
+    repicked: np.ndarray | None = None
 
     def filled_index(self) -> np.ndarray:
         """Fractional slice index of the dense ``depth`` (the fill included), float32 (H, W)."""
@@ -708,6 +713,8 @@ def fill_unreliable(
     sigma_range: float = 0.1,
     floor: float = 1e-3,
     median: int = 0,
+    soft=None,
+    soft_weight: float = 0.1,
 ) -> np.ndarray:
     """Dense depth: unreliable pixels take depth from reliable neighbours, edge-aware.
 
@@ -743,11 +750,18 @@ def fill_unreliable(
         Smallest range weight (keeps the result defined when no coarse neighbour is similar).
     median : int
         Side of a final median filter (0: none).
+    soft : (H, W) bool array, optional
+        Pixels whose depth is a weak estimate (e.g. :func:`halo_repick`'s): they enter the pull
+        *and* the finest push with confidence ``soft_weight`` instead of 0, so they decide a hole
+        that no reliable pixel reaches, while among reliable pixels they are outvoted; their value
+        is blended, not kept.
+    soft_weight : float
+        Confidence of the ``soft`` pixels, in ``(0, 1)``.
 
     Returns
     -------
-    float32 (H, W), finite everywhere.  If no pixel is reliable, the input (NaN replaced by its
-    finite mean) is returned.
+    float32 (H, W), finite everywhere.  If no pixel is reliable (nor soft), the input (NaN
+    replaced by its finite mean) is returned.
     """
     d_in = np.asarray(depth, np.float32)
     rel = np.asarray(reliable, bool)
@@ -755,17 +769,33 @@ def fill_unreliable(
         raise ValueError(f"depth {d_in.shape} and reliable {rel.shape} must be the same 2-D shape")
     rel = rel & np.isfinite(d_in)
     h, w = d_in.shape
+    sft = None
+    if soft is not None:
+        sft = np.asarray(soft, bool)
+        if sft.shape != rel.shape:
+            raise ValueError(f"soft {sft.shape} must have the depth's shape {rel.shape}")
+        sft = sft & ~rel & np.isfinite(d_in)
+        if not sft.any():
+            sft = None
+        elif not rel.any():  # only weak estimates: they are all there is
+            rel, sft = sft, None
 
     if not rel.any():
         fin = np.isfinite(d_in)
         out = np.where(fin, d_in, np.float32(d_in[fin].mean()) if fin.any() else np.float32(0))
         return _median(out.astype(np.float32), median)
-    d = np.where(rel, d_in, np.float32(0)).astype(np.float32)
+    known = rel if sft is None else rel | sft
+    d = np.where(known, d_in, np.float32(0)).astype(np.float32)
     if rel.all():
         return _median(d, median)
     c = rel.astype(np.float32)
     if weights is not None:
         c *= np.clip(np.asarray(weights, np.float32), 1e-6, 1.0)
+    w0 = rel.astype(np.float32)  # confidence at the finest level of the push
+    if sft is not None:
+        sw0 = np.float32(min(max(float(soft_weight), 1e-6), 1.0))
+        c[sft] = sw0
+        w0[sft] = sw0
     g = None
     if guide is not None:
         g = np.asarray(guide, np.float32)
@@ -792,7 +822,7 @@ def fill_unreliable(
     x = xs[-1]
     for lev in range(len(xs) - 2, -1, -1):
         up = _jb_upsample(x, gs[lev], gs[lev + 1], xs[lev].shape, fl)
-        wl = ws[lev] if lev > 0 else rel.astype(np.float32)
+        wl = ws[lev] if lev > 0 else w0
         x = (wl * xs[lev] + (1 - wl) * up).astype(np.float32)
     x = np.where(rel, d, x).astype(np.float32)
     return _median(x, median)
@@ -959,6 +989,13 @@ HALO_MARGIN = 4
 """:func:`halo`: the mean is taken over ``(window + HALO_MARGIN)`` pixels square, the support of a
 focus value (the ``window`` plus the reach of a 5 x 5 stencil on either side)."""
 
+REPICK_DRIFT = 0.3
+""":func:`halo_repick`: a halo peak whose window mean lies more than this fraction of its range from
+both extremes (a clear halo, three times :data:`HALO_DRIFT`) gets its strongest non-halo peak."""
+
+REPICK_WEIGHT = 0.1
+"""Confidence of a re-picked peak in the fill (:func:`fill_unreliable`'s ``soft_weight``)."""
+
 
 def halo(images, index, window: int = 9, *, drift: float = HALO_DRIFT, contrast: float = HALO_CONTRAST,
          margin: int = HALO_MARGIN, to_ref=None) -> np.ndarray:
@@ -1016,12 +1053,13 @@ def halo(images, index, window: int = 9, *, drift: float = HALO_DRIFT, contrast:
     darker at the peak than at some other slice" is backwards: a dark pixel beside a bright one is
     darkest exactly at its own focus.
     """
-    g = np.asarray(images, dtype=np.float32)
-    idx = np.asarray(index)
-    if g.ndim != 3 or idx.shape != g.shape[1:]:
-        raise ValueError(f"images {g.shape} must be (P, H, W) with index {idx.shape} = (H, W)")
-    p = g.shape[0]
-    state = HaloState(window, drift=drift, contrast=contrast, margin=margin)
+    return _halo_state(images, index, window, drift, contrast, margin, to_ref).result()
+
+
+def _halo_slices(g: np.ndarray, state: "HaloState", to_ref):
+    """``(k, mean_k, sd_k)`` of every slice in order, computed two at a time on threads (OpenCV
+    releases the GIL) and resampled by ``to_ref`` when given."""
+    from .._threads import pmap, workers
 
     def stats(k):
         m, sdk = state.statistics(g[k])
@@ -1030,15 +1068,94 @@ def halo(images, index, window: int = 9, *, drift: float = HALO_DRIFT, contrast:
             sdk = np.asarray(to_ref(k, sdk), np.float32)
         return m, sdk
 
-    # the slices' statistics on threads (OpenCV releases the GIL), two at a time; folded in order
-    from .._threads import pmap, workers
-
-    nw = workers()
+    p, nw = g.shape[0], workers()
     for k0 in range(0, p, nw):
         ks = list(range(k0, min(p, k0 + nw)))
         for k, (m, sdk) in zip(ks, pmap(stats, ks, nw)):
-            state.fold(m, sdk, idx == k)
-    return state.result()
+            yield k, m, sdk
+
+
+def _halo_state(images, index, window, drift, contrast, margin, to_ref) -> "HaloState":
+    g = np.asarray(images, dtype=np.float32)
+    idx = np.asarray(index)
+    if g.ndim != 3 or idx.shape != g.shape[1:]:
+        raise ValueError(f"images {g.shape} must be (P, H, W) with index {idx.shape} = (H, W)")
+    state = HaloState(window, drift=drift, contrast=contrast, margin=margin)
+    for k, m, sdk in _halo_slices(g, state, to_ref):
+        state.fold(m, sdk, idx == k)
+    return state
+
+
+def halo_repick(volume, images, state: "HaloState", candidates, *, to_ref=None):
+    """The strongest non-halo peak of every focus curve whose peak is a clear halo.
+
+    :func:`halo` rejects a peak that is a brighter (or darker) neighbour's defocused edge sweeping
+    through the window.  Where that sweep is the largest focus value of the whole curve -- a
+    first-order or z-gradient operator (GRA3, HISR, SFIL, ...) on black mould between bright
+    copper fingers -- the pixel's own, weaker texture peak is still there, at a slice where the
+    window's mean is at an extreme.  This finds it: with ``H_p`` the halo test of :func:`halo`
+    applied at every slice ``p`` (``m_p`` more than ``drift`` of its range from both extremes,
+    where that range exceeds ``contrast`` times ``sd_p``), the pick is ``k' = argmax F_p`` over the
+    slices with ``not H_p`` that are local maxima of the curve.  ``candidates`` are the pixels to
+    re-pick (:func:`_finish` passes the halo peaks that lie more than :data:`REPICK_DRIFT` of the
+    range from both extremes).  The gate is ours (hdrsff).
+
+    Parameters
+    ----------
+    volume : (P, H, W) float32
+        The focus volume.
+    images : (P, H, W) array
+        Its focus images (on each slice's own grid when ``to_ref`` is given, as in :func:`halo`).
+    state : HaloState
+        :func:`halo`'s folded state for these images (its extremes ``lo``, ``hi``).
+    candidates : (H, W) bool
+    to_ref : callable, optional
+        As in :func:`halo`.
+
+    Returns
+    -------
+    (index, ok, curves) : int (H, W), bool (H, W), float32 (P, H, W) or None
+        The re-picked slice (the argmax elsewhere is not meaningful), where one was found among
+        the candidates, and the volume with the halo slices of those curves lowered to their
+        smallest non-halo value (the curves a peak fit and its reliability are judged on);
+        ``None`` when no candidate has a non-halo peak.
+    """
+    v = _check_volume(volume)
+    g = np.asarray(images, dtype=np.float32)
+    p = v.shape[0]
+    cand = np.asarray(candidates, bool)
+    lo, hi = state.lo, state.hi
+    rng = hi - lo
+    d_lim = np.float32(state.drift) * rng
+    c_lim = None
+    halo_p = np.empty(v.shape, bool)
+    for k, m, sdk in _halo_slices(g, state, to_ref):
+        hk = halo_p[k]
+        np.minimum(m - lo, hi - m, out=m)
+        np.greater(m, d_lim, out=hk)
+        c_lim = np.greater(rng, np.float32(state.contrast) * sdk, out=c_lim)
+        hk &= c_lim
+    best = np.full(v.shape[1:], -np.inf, np.float32)
+    pick = np.zeros(v.shape[1:], np.int32)
+    floor = np.full(v.shape[1:], np.inf, np.float32)
+    for k in range(p):
+        f = v[k]
+        ok = ~halo_p[k]
+        np.minimum(floor, np.where(ok, f, np.float32(np.inf)), out=floor)
+        if k > 0:
+            ok &= f >= v[k - 1]
+        if k < p - 1:
+            ok &= f >= v[k + 1]
+        ok &= f > best
+        best[ok] = f[ok]
+        pick[ok] = k
+    found = cand & (best > 0)
+    if not found.any():
+        return pick, found, None
+    curves = v.copy()
+    for k in range(p):
+        np.copyto(curves[k], floor, where=halo_p[k] & found)
+    return pick, found, curves
 
 
 class HaloState:
@@ -1075,6 +1192,14 @@ class HaloState:
         np.maximum(self.hi, mean, out=self.hi)
         np.copyto(self.c, mean, where=at_peak)
         np.copyto(self.sd, sd, where=at_peak)
+
+    def position(self) -> np.ndarray:
+        """How far the peak's window mean lies from the nearer extreme, as a fraction of the range
+        (0 at an extreme, 0.5 in the middle)."""
+        rng = self.hi - self.lo
+        with np.errstate(divide="ignore", invalid="ignore"):
+            pos = np.minimum(self.c - self.lo, self.hi - self.c) / rng
+        return np.where(rng > 0, pos, np.float32(0)).astype(np.float32)
 
     def result(self) -> np.ndarray:
         rng = self.hi - self.lo
@@ -1128,7 +1253,8 @@ def operator_degree(operator: str) -> float:
 def _finish(volume, z, index, *, interpolation, window, median, threshold_db, fill, guide, support, step,
             peak_floor_db=PEAK_FLOOR_DB, fit=None, end_prominence=END_PROMINENCE,
             bimodal_ratio=BIMODAL_RATIO, images=None, degree: float = 1.0,
-            halo_drift: float | None = HALO_DRIFT, images_to_ref=None, peak=None) -> DepthResult:
+            halo_drift: float | None = HALO_DRIFT, images_to_ref=None, peak=None,
+            repick_drift: float | None = REPICK_DRIFT) -> DepthResult:
     """Shared tail of :func:`estimate_depth` and the quad-tree: fit, R, threshold, gates, fill."""
     p = volume.shape[0]
     zz = _check_z(z, p)
@@ -1153,14 +1279,30 @@ def _finish(volume, z, index, *, interpolation, window, median, threshold_db, fi
         # the floor is in dB of image contrast: k times that on a focus value of degree k
         ref = float(np.percentile(peak, 90))
         reliable &= peak >= np.float32(ref * 10.0 ** (-float(peak_floor_db) * _degree(degree) / 20.0))
+    repicked = None
     if images is not None and halo_drift is not None and p >= 3 and reliable.any():
         g = np.asarray(images)
         if g.shape != volume.shape:
             raise ValueError(f"images {g.shape} must have the focus volume's shape {volume.shape}")
-        reliable &= ~halo(g, index, window, drift=halo_drift, to_ref=images_to_ref)
+        state = _halo_state(g, index, window, halo_drift, HALO_CONTRAST, HALO_MARGIN, images_to_ref)
+        hal = state.result()
+        reliable &= ~hal
+        if repick_drift is not None:
+            cand = hal & (state.position() > np.float32(repick_drift))
+            if cand.any():
+                pick, found, curves = halo_repick(volume, g, state, cand, to_ref=images_to_ref)
+                if curves is not None:
+                    # the re-picked peaks get the whole test on their curves (halo slices lowered)
+                    r1 = _finish(curves, zz, pick, interpolation=interpolation, window=window, median=0,
+                                 threshold_db=threshold_db, fill=False, guide=None, support=support, step=step,
+                                 peak_floor_db=peak_floor_db, end_prominence=end_prominence,
+                                 bimodal_ratio=bimodal_ratio, degree=degree, halo_drift=None)
+                    repicked = found & r1.reliable
+                    sub = np.where(repicked, r1.subslice, sub).astype(np.float32)
     depth = index_to_z(sub, zz)
     if fill:
-        depth = fill_unreliable(depth, reliable, guide, sigma_range=FILL_SIGMA_RANGE, median=median)
+        depth = fill_unreliable(depth, reliable, guide, sigma_range=FILL_SIGMA_RANGE, median=median,
+                                soft=repicked, soft_weight=REPICK_WEIGHT)
     else:
         depth = _median(depth, median)
     return DepthResult(
@@ -1173,6 +1315,7 @@ def _finish(volume, z, index, *, interpolation, window, median, threshold_db, fi
         sigma=sig,
         z=np.asarray(zz, np.float32),
         threshold_db=thr,
+        repicked=repicked,
     )
 
 
@@ -1195,6 +1338,7 @@ def estimate_depth(
     degree: float = 1.0,
     halo_drift: float | None = HALO_DRIFT,
     images_to_ref=None,
+    repick_drift: float | None = REPICK_DRIFT,
 ) -> DepthResult:
     """Depth map from a focus volume: argmax, sub-slice interpolation, reliability, fill.
 
@@ -1253,6 +1397,12 @@ def estimate_depth(
     images_to_ref : callable ``(k, map) -> map``, optional
         ``images`` are on each slice's own grid and the volume registered onto the output grid:
         how to resample a map of slice ``k`` there (``to_ref`` of :func:`halo`).
+    repick_drift : float or None
+        A halo peak whose window mean lies more than this fraction of its range from both
+        extremes (default :data:`REPICK_DRIFT`) is replaced by the curve's strongest non-halo peak
+        (:func:`halo_repick`); if that peak passes the same tests on the curve with its halo
+        slices lowered, it enters the fill with the weak confidence :data:`REPICK_WEIGHT`
+        (``DepthResult.repicked``).  ``None`` disables; needs ``images``.
 
     Returns
     -------
@@ -1283,7 +1433,8 @@ def estimate_depth(
     return _finish(v, z, index, peak=peak, interpolation=interpolation, window=window, median=median,
                    threshold_db=threshold_db, fill=fill, guide=guide, support=support, step=step,
                    peak_floor_db=peak_floor_db, end_prominence=end_prominence, bimodal_ratio=bimodal_ratio,
-                   images=images, degree=degree, halo_drift=halo_drift, images_to_ref=images_to_ref)
+                   images=images, degree=degree, halo_drift=halo_drift, images_to_ref=images_to_ref,
+                   repick_drift=repick_drift)
 
 
 # ----------------------------------------------------------------------------------------------
