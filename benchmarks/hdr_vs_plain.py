@@ -93,14 +93,16 @@ def naive_images(rad: np.ndarray, tonemap: str) -> np.ndarray:
     return np.clip(np.nan_to_num(out), 0, 1).astype(np.float32)
 
 
-def depth_map(images, z, op=DEFAULT_FOCUS, window=DEFAULT_WINDOW, aggregation="edge"):
-    """The common SFF back end: focus volume (edge-aware or box), then estimate_depth as the pipeline calls it."""
+def depth_map(images, z, op=DEFAULT_FOCUS, window=DEFAULT_WINDOW, aggregation="edge", hdr=True):
+    """The common SFF back end: focus volume (edge-aware or box), then estimate_depth as the pipeline calls it
+    (the halo re-pick on HDR images only, ``hdr``)."""
     if aggregation == "edge":
         vol = edge_aware_volume(images, op, window)
     else:
         vol = focus_volume(images, op, window)
+    kw = {} if hdr else {"repick_drift": None}
     return estimate_depth(vol, z, window=window, guide=images[len(images) // 2], images=images,
-                          degree=operator_degree(op))
+                          degree=operator_degree(op), **kw)
 
 
 def rmse_slices(depth, acq, mask=None) -> float:
@@ -123,7 +125,7 @@ def run(specimens, seeds, height, width, n_slices, ops, aggregation, verbose=Tru
                       "naive-log": naive_images(rad, "log"), "naive-Reinhard": naive_images(rad, "reinhard")}
             for src, imgs in stacks.items():
                 for op in ops:
-                    d = depth_map(imgs, br.z_um, op, aggregation=aggregation).depth
+                    d = depth_map(imgs, br.z_um, op, aggregation=aggregation, hdr=src != "plain").depth
                     res.setdefault((name, src, op), []).append((rmse_slices(d, br), rmse_slices(d, br, br.mask)))
             if verbose:
                 print(f"  {name} seed {seed}: {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)

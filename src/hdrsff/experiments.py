@@ -255,19 +255,22 @@ def tonemapped_grey(stack, hdr, name: str) -> np.ndarray:
     return grey
 
 
-def depth_map(grey: np.ndarray, z_um, operator: str, *, window: int = 9, reference_index: int | None = None):
+def depth_map(grey: np.ndarray, z_um, operator: str, *, window: int = 9, reference_index: int | None = None,
+              hdr: bool = True):
     """Depth (µm) of a grey stack with ``operator``: the pipeline's focus volume
     (:func:`hdrsff.pipeline.focus_volume_of`) then :func:`estimate_depth`, with the defaults, the
     guide image (the reference slice), the focus images (for the halo gate) and the operator's
     homogeneity degree (for the peak floor, :func:`hdrsff.focus.depth.operator_degree`), as
-    :func:`hdrsff.pipeline.reconstruct` passes them."""
+    :func:`hdrsff.pipeline.reconstruct` passes them; ``hdr=False`` (a single-exposure stack) without
+    the halo re-pick, as ``reconstruct`` does for such stacks."""
     from .focus.depth import operator_degree
     from .pipeline import focus_volume_of
 
     ref = grey.shape[0] // 2 if reference_index is None else int(reference_index)
     vol = focus_volume_of(grey, operator, window)
+    kw = {} if hdr else {"repick_drift": None}
     return estimate_depth(vol, np.asarray(z_um, np.float64), window=window, guide=grey[ref], images=grey,
-                          degree=operator_degree(operator)).depth
+                          degree=operator_degree(operator), **kw).depth
 
 
 def score(depth: np.ndarray, trial: Trial) -> dict:
@@ -335,7 +338,7 @@ def table1_records(specimens=EXPERIMENT_SPECIMENS, seeds=3, operators=TABLE1_OPE
                 ticks.show(f"{spec} seed {seed}: {mode} {op}")
                 t0 = time.perf_counter()
                 d = depth_map(grey[mode], trial.z_um, op, window=settings.window,
-                              reference_index=stack.reference_index)
+                              reference_index=stack.reference_index, hdr=mode == "hdr")
                 rows.append({"specimen": spec, "seed": seed, "mode": mode, "operator": op,
                              **score(d, trial), "seconds": time.perf_counter() - t0})
                 if on_depth is not None:
@@ -377,7 +380,7 @@ def table2_records(specimens=EXPERIMENT_SPECIMENS, seeds=3, tonemappers=None, se
         t_default = time.perf_counter() - t0
         plain = load_focus_stack(trial.plain_stack).grey
         d = depth_map(plain, trial.z_um, op, window=settings.window,
-                      reference_index=trial.plain_stack.reference_index)
+                      reference_index=trial.plain_stack.reference_index, hdr=False)
         rows.append({"specimen": spec, "seed": seed, "mode": "normal", "tonemap": "", "operator": op,
                      **score(d, trial), "seconds": 0.0})
         ticks.advance()

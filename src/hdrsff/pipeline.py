@@ -511,18 +511,27 @@ def reconstruct(
         # the halo gate gets the focus images (their window statistics are registered like the
         # volume); the peak floor is in units of image contrast, for the operator's degree
         kw.update(images=gate_images, degree=operator_degree(op.name), images_to_ref=gate_to_ref)
+        if hdr is None:
+            # the halo re-pick is for HDR focus images: on single-exposure stacks its peaks are
+            # mostly wrong (docs/experiments.md, Table 1 section)
+            kw["repick_drift"] = None
         if method == "pixel":
             result = estimate_depth(volume, z, **kw)
         else:
             result = quadtree_depth(volume, z, **kw)
         if alignment is not None and not alignment.coverage.all():
             # pixels that some slice never covers have no complete focus curve: refill them
-            from .focus.depth import FILL_SIGMA_RANGE, fill_unreliable, index_to_z
+            from .focus.depth import FILL_SIGMA_RANGE, REPICK_WEIGHT, fill_unreliable, index_to_z
 
             result.reliable &= alignment.coverage
+            soft = None
+            if result.repicked is not None:  # the halo re-pick's weak estimates, where covered
+                result.repicked = result.repicked & alignment.coverage
+                soft = result.repicked
             # the same fill as estimate_depth's (its range sigma: the default 0.1 pulls harder)
             result.depth = fill_unreliable(index_to_z(result.subslice, z), result.reliable, ref,
-                                           sigma_range=FILL_SIGMA_RANGE, median=median)
+                                           sigma_range=FILL_SIGMA_RANGE, median=median, soft=soft,
+                                           soft_weight=REPICK_WEIGHT)
     with timer("fusion"):
         # HDR: the display images (registered above when aligned), not the log-encoded focus images
         images = colour if colour is not None else (hdr.display if hdr is not None else grey)

@@ -506,6 +506,34 @@ def test_halo_repick_finds_the_mould_under_the_fingers_halo(chip_small, operator
     assert rmse(on) < 0.75 * rmse(off)
 
 
+@pytest.mark.parametrize("operator,uniform", [("GRA3", True), ("HISR", False), ("SML", True)])
+def test_halo_repick_test_equals_a_second_full_pass(chip_small, operator, uniform):
+    """``estimate_depth`` re-tests the re-picked peaks on the pixels that differ from its first pass
+    only; the reference is the plain definition: a whole second pass of the tests (``_finish``
+    without the halo gate) over the volume with the halo slices of the re-picked curves lowered."""
+    from hdrsff.pipeline import focus_volume_of
+
+    grey, t = chip_small
+    vol = focus_volume_of(grey, operator, 9)
+    z = np.asarray(t.z_um, np.float64)
+    if not uniform:
+        z = z + 0.15 * np.sin(np.arange(z.size)) * (z[1] - z[0])
+    deg = D.operator_degree(operator)
+    got = estimate_depth(vol, z, window=9, images=grey, degree=deg, fill=False)
+    first = estimate_depth(vol, z, window=9, images=grey, degree=deg, fill=False, repick_drift=None)
+    state = D._halo_state(grey, first.index, 9, D.HALO_DRIFT, D.HALO_CONTRAST, D.HALO_MARGIN, None)
+    cand = state.result() & (state.position() > D.REPICK_DRIFT)
+    pick, found, halo_p, low = D.halo_repick(vol, grey, state, cand)
+    curves = np.where(halo_p & found[None], low[None], vol).astype(np.float32)
+    second = D._finish(curves, z, pick, interpolation="gauss", window=9, median=0, threshold_db=None, fill=False,
+                       guide=None, support="auto", step=1, degree=deg)
+    want = found & second.reliable
+    assert want.sum() > 20
+    np.testing.assert_array_equal(got.repicked, want)
+    np.testing.assert_array_equal(got.subslice, np.where(want, second.subslice, first.subslice))
+    np.testing.assert_array_equal(got.reliable, first.reliable)
+
+
 def test_operator_degree_is_the_homogeneity_of_the_operator():
     from hdrsff.focus import focus_volume
 

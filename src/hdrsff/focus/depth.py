@@ -341,12 +341,22 @@ tails and the Guo fit is biased.  Measured: depth on the simulated letter's card
 -> 0.114 slices."""
 
 
-def _auto_half(volume, index, pos, dzm, tp=None) -> np.ndarray:
-    mu, var, amp, ok = _three_point(volume, index, pos, 1, True) if tp is None else tp
-    sig = np.where(ok & (var > 0), np.sqrt(np.maximum(var, 0)) / np.float32(dzm), np.float32(1)).astype(np.float32)
-    sig = cv2.medianBlur(np.ascontiguousarray(sig), 5) if min(sig.shape) >= 3 else sig
+def _three_point_width(tp, dzm) -> np.ndarray:
+    """Per-pixel width (slices) of the three-point Gaussian fit ``tp``; 1 where it does not exist."""
+    mu, var, amp, ok = tp
+    return np.where(ok & (var > 0), np.sqrt(np.maximum(var, 0)) / np.float32(dzm), np.float32(1)).astype(np.float32)
+
+
+def _half_from_width(width: np.ndarray) -> np.ndarray:
+    """The adaptive half-width from the three-point width map: its 5 x 5 median, scaled and clipped."""
+    sig = cv2.medianBlur(np.ascontiguousarray(width), 5) if min(width.shape) >= 3 else width
     h = np.clip(np.rint(AUTO_KAPPA * sig), 1, AUTO_HMAX).astype(np.int32)
     return np.where(sig < np.float32(AUTO_MIN_SIGMA), np.int32(1), h)
+
+
+def _auto_half(volume, index, pos, dzm, tp=None) -> np.ndarray:
+    tp = _three_point(volume, index, pos, 1, True) if tp is None else tp
+    return _half_from_width(_three_point_width(tp, dzm))
 
 
 END_MARGIN = 2.0
@@ -407,8 +417,11 @@ def _adaptive_fit(volume, index, pos, dzm, half, log: bool, tp):
     return mu, var, amp, ok
 
 
-def _fit(volume: np.ndarray, index, method: str, z, support, step):
-    """Core of :func:`interpolate_peak`: returns (subslice, sigma, amplitude, valid)."""
+def _fit(volume: np.ndarray, index, method: str, z, support, step, *, half=None, stash: dict | None = None):
+    """Core of :func:`interpolate_peak`: returns (subslice, sigma, amplitude, valid, centre).
+
+    ``half``: the adaptive half-width map, when the caller has it (``support="auto"`` only);
+    ``stash``: a dict that receives the three-point width map ``"width"`` and ``"half"``."""
     p, h, w = volume.shape
     index = np.asarray(index)
     if index.shape != (h, w):
@@ -426,7 +439,14 @@ def _fit(volume: np.ndarray, index, method: str, z, support, step):
     fit_log = method != "parabola"
     tp = _three_point(volume, index, pos, 1, True) if (support == "auto" or fit_log) else None  # shared below
     if support == "auto":
-        half = _auto_half(volume, index, pos, dzm, tp)
+        if half is None:
+            width = _three_point_width(tp, dzm)
+            half = _half_from_width(width)
+            if stash is not None:
+                stash["width"] = width
+        half = np.asarray(half, np.int32)
+        if stash is not None:
+            stash["half"] = half
     else:
         if int(support) < 1:
             raise ValueError(f"support must be 'auto' or a half-width >= 1, got {support!r}")
@@ -593,7 +613,13 @@ def reliability(volume, subslice, sigma, amplitude, window: int = 9, max_sigma: 
     flat curve with an offset (textureless or saturated areas) is fitted well by a very wide
     Gaussian and would get a high R, so curves wider than ``max_sigma`` get R = 0.
     """
-    v = _check_volume(volume)
+    rel, bad = _fit_error(_check_volume(volume), subslice, sigma, amplitude, max_sigma)
+    return _reliability_of(rel, bad, window)
+
+
+def _fit_error(v: np.ndarray, subslice, sigma, amplitude, max_sigma=None):
+    """Per pixel: the fitting error of :func:`reliability` before its window, ``err / (P F_max)``
+    (1 where there is no fit), and the mask of those pixels."""
     p = v.shape[0]
     mu = np.asarray(subslice, np.float32)
     sg = np.maximum(np.asarray(sigma, np.float32), np.float32(1e-6))
@@ -611,7 +637,11 @@ def reliability(volume, subslice, sigma, amplitude, window: int = 9, max_sigma: 
         rel = err / (np.float32(p) * fmax)
     smax = max(p / 3.0, 1.5) if max_sigma is None else float(max_sigma)
     bad = ~(np.isfinite(rel) & (fmax > 0) & (a > 0) & np.isfinite(a) & (sg <= np.float32(smax)))
-    rel = np.where(bad, np.float32(1), rel).astype(np.float32)
+    return np.where(bad, np.float32(1), rel).astype(np.float32), bad
+
+
+def _reliability_of(rel: np.ndarray, bad: np.ndarray, window: int) -> np.ndarray:
+    """R (dB) from the per-pixel fitting error: its ``window`` box mean, ``-20 log10``, 0 on ``bad``."""
     win = max(1, int(window))
     rel_s = cv2.blur(rel, (win, win), borderType=cv2.BORDER_REPLICATE) if win > 1 else rel
     with np.errstate(divide="ignore"):
@@ -1114,11 +1144,11 @@ def halo_repick(volume, images, state: "HaloState", candidates, *, to_ref=None):
 
     Returns
     -------
-    (index, ok, curves) : int (H, W), bool (H, W), float32 (P, H, W) or None
-        The re-picked slice (the argmax elsewhere is not meaningful), where one was found among
-        the candidates, and the volume with the halo slices of those curves lowered to their
-        smallest non-halo value (the curves a peak fit and its reliability are judged on);
-        ``None`` when no candidate has a non-halo peak.
+    (index, ok, halo_slices, floor) : int (H, W), bool (H, W), bool (P, H, W), float32 (H, W)
+        The re-picked slice (elsewhere the best non-halo local maximum, or 0), the candidates where
+        one was found, the halo test of every slice, and the curve's smallest non-halo value.  The
+        curves a re-picked peak is judged on (:func:`_finish`) are the volume with the halo slices
+        of the ``ok`` pixels lowered to ``floor``.
     """
     v = _check_volume(volume)
     g = np.asarray(images, dtype=np.float32)
@@ -1150,12 +1180,74 @@ def halo_repick(volume, images, state: "HaloState", candidates, *, to_ref=None):
         best[ok] = f[ok]
         pick[ok] = k
     found = cand & (best > 0)
-    if not found.any():
-        return pick, found, None
-    curves = v.copy()
-    for k in range(p):
-        np.copyto(curves[k], floor, where=halo_p[k] & found)
-    return pick, found, curves
+    return pick, found, halo_p, floor
+
+
+def _retest(volume, index, pick, found, halo_p, floor, first: dict, *, z_fit, interpolation, support, step,
+            window, threshold_db, peak_floor_db, end_prominence, bimodal_ratio, degree):
+    """The test of :func:`_finish` on the re-picked peaks: ``(passed, subslice)`` on ``found``.
+
+    What a second :func:`_finish` on the lowered curves (the volume with ``halo_p`` slices set to
+    ``floor`` on ``found``) at index ``pick`` would decide there, computed on the pixels that
+    differ from the first pass only: the curves of ``found`` and the pixels where ``pick != index``,
+    plus those whose adaptive fit width changes through the 5 x 5 median; everything else -- the
+    fitting errors the reliability's window averages, the peak map of the floor, the fits the
+    adaptive threshold is the median of -- is the first pass's (``first``).  The result equals the
+    second pass exactly, except that its floor gate is applied whenever a pixel passes R (the
+    full pass applies it when a pixel passes every gate)."""
+    p = volume.shape[0]
+    changed = found | (pick != index)
+    vflat = volume.reshape(p, -1)
+
+    def columns(sel):
+        flat = np.flatnonzero(sel)
+        cols = vflat[:, flat]
+        low = halo_p.reshape(p, -1)[:, flat] & found.reshape(-1)[flat][None]
+        np.copyto(cols, np.broadcast_to(floor.reshape(-1)[flat][None], cols.shape), where=low)
+        return flat, cols[:, None, :], pick.reshape(-1)[flat][None, :]
+
+    half = None
+    refit = changed
+    if support == "auto":
+        pos, dzm = _positions(p, z_fit)
+        width = first.get("width")
+        if width is None:
+            width = _three_point_width(_three_point(volume, index, pos, 1, True), dzm)
+        flat, cols, ix = columns(changed)
+        w2 = width.copy()
+        w2.reshape(-1)[flat] = _three_point_width(_three_point(cols, ix, pos, 1, True), dzm)[0]
+        half2 = _half_from_width(w2)
+        refit = changed | (half2 != first["half"])
+        half = half2.reshape(-1)[np.flatnonzero(refit)][None, :]
+    flat, cols, ix = columns(refit)
+    sub_c, sig_c, amp_c, valid_c, centre_c = _fit(cols, ix, interpolation, z_fit, support, step, half=half)
+    rel_c, bad_c = _fit_error(cols, centre_c, sig_c, np.where(valid_c, amp_c, np.float32(0)).astype(np.float32))
+    rel, bad, valid, peak = (first[k].copy() for k in ("rel", "bad", "valid", "peak"))
+    for full, part in ((rel, rel_c), (bad, bad_c), (valid, valid_c), (peak, cols.max(axis=0))):
+        full.reshape(-1)[flat] = part[0]
+    r = _reliability_of(rel, bad, window)
+    thr = _adaptive_threshold(r, valid, threshold_db)
+    # the gates on the re-picked pixels (per-pixel tests: on their columns)
+    fpos = np.flatnonzero(found.reshape(-1)[flat])  # positions of the found pixels among `flat`
+    ffl = flat[fpos]
+    fcols, fix = cols[:, :, fpos], ix[:, fpos]
+    ok = valid.reshape(-1)[ffl] & (r.reshape(-1)[ffl] >= thr)
+    fpeak = peak.reshape(-1)[ffl]
+    if p >= 3 and (end_prominence is not None or bimodal_ratio is not None):
+        med = median_z(fcols)[0]
+        if end_prominence is not None:
+            end = (fix[0] == 0) | (fix[0] == p - 1)
+            ok &= ~end | (fpeak >= np.float32(end_prominence) * med)
+        if bimodal_ratio is not None:
+            ok &= ~bimodal(fcols, fix, bimodal_ratio, median=med[None])[0]
+    if peak_floor_db is not None and (valid & (r >= thr)).any():
+        ref = float(np.percentile(peak, 90))
+        ok &= fpeak >= np.float32(ref * 10.0 ** (-float(peak_floor_db) * _degree(degree) / 20.0))
+    passed = np.zeros(found.shape, bool)
+    passed.reshape(-1)[ffl] = ok
+    sub = np.zeros(found.shape, np.float32)
+    sub.reshape(-1)[ffl] = sub_c[0, fpos]
+    return passed, sub
 
 
 class HaloState:
@@ -1259,11 +1351,14 @@ def _finish(volume, z, index, *, interpolation, window, median, threshold_db, fi
     p = volume.shape[0]
     zz = _check_z(z, p)
     uniform = p < 3 or np.allclose(np.diff(zz), zz[1] - zz[0], rtol=1e-6, atol=0)
+    z_fit = None if uniform else zz
+    first: dict = {}
     if fit is None:
-        fit = _fit(volume, index, interpolation, None if uniform else zz, support, step)
+        fit = _fit(volume, index, interpolation, z_fit, support, step, stash=first)
     sub, sig, amp, valid, centre = fit
     amp_r = np.where(valid, amp, np.float32(0)).astype(np.float32)
-    r = reliability(volume, centre, sig, amp_r, window=window)
+    rel, bad = _fit_error(volume, centre, sig, amp_r)
+    r = _reliability_of(rel, bad, window)
     thr = _adaptive_threshold(r, valid, threshold_db)
     peak = volume.max(axis=0) if peak is None else peak
     reliable = valid & (r >= thr)
@@ -1290,15 +1385,18 @@ def _finish(volume, z, index, *, interpolation, window, median, threshold_db, fi
         if repick_drift is not None:
             cand = hal & (state.position() > np.float32(repick_drift))
             if cand.any():
-                pick, found, curves = halo_repick(volume, g, state, cand, to_ref=images_to_ref)
-                if curves is not None:
+                pick, found, halo_p, low = halo_repick(volume, g, state, cand, to_ref=images_to_ref)
+                if found.any():
                     # the re-picked peaks get the whole test on their curves (halo slices lowered)
-                    r1 = _finish(curves, zz, pick, interpolation=interpolation, window=window, median=0,
-                                 threshold_db=threshold_db, fill=False, guide=None, support=support, step=step,
-                                 peak_floor_db=peak_floor_db, end_prominence=end_prominence,
-                                 bimodal_ratio=bimodal_ratio, degree=degree, halo_drift=None)
-                    repicked = found & r1.reliable
-                    sub = np.where(repicked, r1.subslice, sub).astype(np.float32)
+                    if "half" not in first and support == "auto" and p >= 3:
+                        first["half"] = _auto_half(volume, index, *_positions(p, z_fit))
+                    first.update(rel=rel, bad=bad, valid=valid, peak=peak)
+                    repicked, sub_r = _retest(volume, index, pick, found, halo_p, low, first, z_fit=z_fit,
+                                              interpolation=interpolation, support=support, step=step,
+                                              window=window, threshold_db=threshold_db,
+                                              peak_floor_db=peak_floor_db, end_prominence=end_prominence,
+                                              bimodal_ratio=bimodal_ratio, degree=degree)
+                    sub = np.where(repicked, sub_r, sub).astype(np.float32)
     depth = index_to_z(sub, zz)
     if fill:
         depth = fill_unreliable(depth, reliable, guide, sigma_range=FILL_SIGMA_RANGE, median=median,
@@ -1403,6 +1501,8 @@ def estimate_depth(
         (:func:`halo_repick`); if that peak passes the same tests on the curve with its halo
         slices lowered, it enters the fill with the weak confidence :data:`REPICK_WEIGHT`
         (``DepthResult.repicked``).  ``None`` disables; needs ``images``.
+        :func:`hdrsff.pipeline.reconstruct` uses it on HDR focus images only: on single-exposure
+        stacks its peaks were mostly wrong (the simulated chip with SML: 2 % within a slice).
 
     Returns
     -------

@@ -30,7 +30,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from .depth import DepthResult, PEAK_FLOOR_DB, _check_volume, _finish, _take
+from .depth import PEAK_FLOOR_DB, REPICK_DRIFT, DepthResult, _check_volume, _finish, _take
 
 __all__ = [
     "DEFAULT_MIN_BLOCK",
@@ -288,6 +288,7 @@ def quadtree_depth(
     images=None,
     degree: float = 1.0,
     images_to_ref=None,
+    repick_drift: float | None = REPICK_DRIFT,
 ) -> DepthResult:
     """Depth from the quad-tree decision map, refined per pixel to sub-slice precision.
 
@@ -303,8 +304,8 @@ def quadtree_depth(
     Parameters are those of :func:`estimate_depth` plus ``ratio``, ``min_block`` (pixels),
     ``clean``, ``search`` (slices), ``radius`` and ``min_area`` (pixels), and ``maps``: focus
     maps for the decomposition only (e.g. Bai's SWML volume), default the volume itself;
-    ``images``, ``degree`` and ``images_to_ref`` are passed to the gates as by
-    :func:`estimate_depth` (the halo test, the peak floor in contrast units).
+    ``images``, ``degree``, ``images_to_ref`` and ``repick_drift`` are passed to the gates as by
+    :func:`estimate_depth` (the halo test and its re-pick, the peak floor in contrast units).
 
     Measured on the WLSR stacks 4 / 6 (LAPM, W = 9; ``python tests/focus/test_wlsr.py``): RMSE
     0.237 / 0.104 slices, the same as :func:`estimate_depth` on these clean stacks; on noisy
@@ -326,4 +327,5 @@ def quadtree_depth(
     index = _constrained_argmax(v, labels, search)
     return _finish(v, z, index, interpolation=interpolation, window=window, median=median,
                    threshold_db=threshold_db, fill=fill, guide=guide, support=support, step=step,
-                   peak_floor_db=peak_floor_db, images=images, degree=degree, images_to_ref=images_to_ref)
+                   peak_floor_db=peak_floor_db, images=images, degree=degree, images_to_ref=images_to_ref,
+                   repick_drift=repick_drift)
