@@ -44,7 +44,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 
 from hdrsff.focus import focus_volume  # noqa: E402
-from hdrsff.focus.depth import edge_aware_volume, estimate_depth, operator_degree  # noqa: E402
+from hdrsff.focus.depth import edge_aware_volume, estimate_depth, operator_degree, repick_drift_for  # noqa: E402
 from hdrsff.merge import merge_bracket  # noqa: E402
 from hdrsff.pipeline import DEFAULT_FOCUS, DEFAULT_WINDOW, _calibration_slices  # noqa: E402
 from hdrsff.response import calibrate  # noqa: E402
@@ -95,14 +95,13 @@ def naive_images(rad: np.ndarray, tonemap: str) -> np.ndarray:
 
 def depth_map(images, z, op=DEFAULT_FOCUS, window=DEFAULT_WINDOW, aggregation="edge", hdr=True):
     """The common SFF back end: focus volume (edge-aware or box), then estimate_depth as the pipeline calls it
-    (the halo re-pick on HDR images only, ``hdr``)."""
+    (the halo re-pick as ``reconstruct`` makes it: HDR images, ramp-sensitive operators)."""
     if aggregation == "edge":
         vol = edge_aware_volume(images, op, window)
     else:
         vol = focus_volume(images, op, window)
-    kw = {} if hdr else {"repick_drift": None}
     return estimate_depth(vol, z, window=window, guide=images[len(images) // 2], images=images,
-                          degree=operator_degree(op), **kw)
+                          degree=operator_degree(op), repick_drift=repick_drift_for(op, hdr))
 
 
 def rmse_slices(depth, acq, mask=None) -> float:

@@ -190,10 +190,12 @@ def test_cli_experiment_errors_are_one_line():
         assert len(lines) == 1 and needle in lines[0] and "Traceback" not in r.stderr, r.stderr
 
 
-def test_reconstruct_re_picks_halo_peaks_on_hdr_stacks_only(acquisitions):
-    """The halo re-pick (``hdrsff.focus.depth.halo_repick``) runs on HDR focus images; on single
-    auto-exposed frames its peaks were mostly wrong, and ``reconstruct`` leaves it off there."""
+def test_reconstruct_re_picks_halo_peaks_on_hdr_stacks_with_ramp_sensitive_operators(acquisitions):
+    """The halo re-pick (``hdrsff.focus.depth.halo_repick``) runs on HDR focus images with an operator
+    that responds to a smooth ramp; on single auto-exposed frames its peaks were mostly wrong, and the
+    Laplacians (the default SML) have no ramp peaks to replace: ``reconstruct`` leaves it off there."""
     hdr = _reconstruct(acquisitions[("chip", "bracket")] / "manifest.csv", focus="GRA3")
     plain = _reconstruct(acquisitions[("chip", "auto")] / "manifest.csv", focus="GRA3")
+    sml = _reconstruct(acquisitions[("chip", "bracket")] / "manifest.csv")
     assert hdr.result.repicked is not None and hdr.result.repicked.mean() > 0.01
-    assert plain.result.repicked is None
+    assert plain.result.repicked is None and sml.result.repicked is None

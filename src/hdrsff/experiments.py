@@ -263,14 +263,13 @@ def depth_map(grey: np.ndarray, z_um, operator: str, *, window: int = 9, referen
     homogeneity degree (for the peak floor, :func:`hdrsff.focus.depth.operator_degree`), as
     :func:`hdrsff.pipeline.reconstruct` passes them; ``hdr=False`` (a single-exposure stack) without
     the halo re-pick, as ``reconstruct`` does for such stacks."""
-    from .focus.depth import operator_degree
+    from .focus.depth import operator_degree, repick_drift_for
     from .pipeline import focus_volume_of
 
     ref = grey.shape[0] // 2 if reference_index is None else int(reference_index)
     vol = focus_volume_of(grey, operator, window)
-    kw = {} if hdr else {"repick_drift": None}
     return estimate_depth(vol, np.asarray(z_um, np.float64), window=window, guide=grey[ref], images=grey,
-                          degree=operator_degree(operator), **kw).depth
+                          degree=operator_degree(operator), repick_drift=repick_drift_for(operator, hdr)).depth
 
 
 def score(depth: np.ndarray, trial: Trial) -> dict:

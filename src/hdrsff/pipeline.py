@@ -22,7 +22,7 @@ from . import __version__
 from . import io as hio
 from .errors import HdrsffError
 from .focus import focus_measure, get_operator
-from .focus.depth import DepthResult, estimate_depth, operator_degree
+from .focus.depth import DepthResult, estimate_depth, operator_degree, repick_drift_for
 from .focus.quadtree import quadtree_depth
 from .fusion import all_in_focus
 from .merge import merge_bracket
@@ -511,10 +511,8 @@ def reconstruct(
         # the halo gate gets the focus images (their window statistics are registered like the
         # volume); the peak floor is in units of image contrast, for the operator's degree
         kw.update(images=gate_images, degree=operator_degree(op.name), images_to_ref=gate_to_ref)
-        if hdr is None:
-            # the halo re-pick is for HDR focus images: on single-exposure stacks its peaks are
-            # mostly wrong (docs/experiments.md, Table 1 section)
-            kw["repick_drift"] = None
+        # the halo re-pick: HDR focus images, operators that respond to a smooth ramp
+        kw["repick_drift"] = repick_drift_for(op.name, hdr=hdr is not None)
         if method == "pixel":
             result = estimate_depth(volume, z, **kw)
         else:

@@ -534,6 +534,19 @@ def test_halo_repick_test_equals_a_second_full_pass(chip_small, operator, unifor
     np.testing.assert_array_equal(got.reliable, first.reliable)
 
 
+def test_ramp_response_separates_derivative_from_laplacian_operators():
+    """A smooth ramp has a constant gradient and no second derivative: first-derivative operators
+    see it as texture of its contrast, Laplacians and variances of a derivative do not."""
+    ramp_blind = ["SML", "LAPM", "LAPD", "LAP3", "LAPE", "LAPV", "TENV", "WAVV"]
+    ramp_seeing = ["TENG", "GDER", "GRAE", "GRAS", "HISR", "SFIL", "GRA3", "BREN", "SFRQ", "GLVA"]
+    for name in ramp_blind:
+        assert D.operator_ramp_response(name) < 0.01, name
+        assert D.repick_drift_for(name) is None
+    for name in ramp_seeing:
+        assert D.operator_ramp_response(name) > 0.6, name
+        assert D.repick_drift_for(name) == D.REPICK_DRIFT and D.repick_drift_for(name, hdr=False) is None
+
+
 def test_operator_degree_is_the_homogeneity_of_the_operator():
     from hdrsff.focus import focus_volume
 

@@ -1341,6 +1341,60 @@ def operator_degree(operator: str) -> float:
     return _DEGREES[name]
 
 
+_RAMPS: dict[str, float] = {}
+
+
+def operator_ramp_response(operator: str) -> float:
+    """How strongly a focus operator responds to a smooth intensity ramp, against texture, measured.
+
+    A halo is a smooth ramp: the defocused edge of a brighter neighbour raises a window's
+    brightness slowly across it and along z.  First-derivative operators (gradients, Tenengrad,
+    Brenner, GRA3's z-gradient, ranges, local variances) respond to a ramp as to texture of the same
+    local contrast; second-derivative ones (the Laplacians SML, LAPM, LAPD, LAP3, LAPE, LAPV) and
+    the variances of a derivative (TENV, WAVV) hardly do -- the derivative of a ramp is constant.
+    The probe: a 3-slice stack ``I = 0.3 + 0.004 x + 0.004 y + 0.02 p`` (pixels, slices) and a smooth
+    random texture with the same standard deviation over a 5 px window; the value is
+    ``(median F(ramp) / median F(texture)) ** (1 / max(k, 1))`` on the middle slice (``k`` the
+    :func:`operator_degree`), i.e. a ratio of image contrasts.  Cached per operator.
+    """
+    from . import focus_volume, get_operator
+
+    name = get_operator(operator).name
+    if name not in _RAMPS:
+        n = 48
+        yy, xx = np.mgrid[0:n, 0:n].astype(np.float32)
+        ramp = np.stack([0.3 + 0.004 * (xx + yy) + 0.02 * k for k in range(3)]).astype(np.float32)
+        rng = np.random.default_rng(54321)
+        tex = cv2.GaussianBlur(rng.random((3 * n, n), dtype=np.float32), (0, 0), 1.0).reshape(3, n, n)
+        local = float(np.std(ramp[1, 20:25, 20:25]))
+        tex = (0.3 + (tex - tex.mean()) * np.float32(local / max(float(tex[1].std()), 1e-12))).astype(np.float32)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            fr = float(np.median(focus_volume(ramp, name, 5)[1, 8:-8, 8:-8]))
+            ft = float(np.median(focus_volume(tex, name, 5)[1, 8:-8, 8:-8]))
+        ratio = fr / ft if ft > 0 and np.isfinite(fr) else 0.0
+        _RAMPS[name] = float(max(ratio, 0.0) ** (1.0 / max(operator_degree(name), 1.0)))
+    return _RAMPS[name]
+
+
+REPICK_RAMP = 0.25
+"""The halo re-pick is for operators whose :func:`operator_ramp_response` is at least this (every
+Table 1 operator is either below 0.01 or above 0.6)."""
+
+
+def repick_drift_for(operator: str, hdr: bool = True) -> float | None:
+    """``repick_drift`` of :func:`estimate_depth` as :func:`hdrsff.pipeline.reconstruct` sets it:
+    :data:`REPICK_DRIFT` for HDR focus images and an operator that responds to a smooth ramp
+    (:func:`operator_ramp_response` >= :data:`REPICK_RAMP`), else ``None``.
+
+    Where the focus curve's largest peak is a halo, it is the ramp of a neighbour's defocused edge:
+    operators blind to ramps (the Laplacians, the default SML) have no such peaks to replace, and on
+    the simulated specimens the re-pick only cost them (SML, HDR, 512 x 384: screw 0.236 -> 0.237,
+    chip 0.612 -> 0.616 z-steps; the screw at 1632 x 1224: 6.93 -> 7.46) and time.  On single
+    auto-exposed frames its peaks were mostly wrong (docs/experiments.md)."""
+    if not hdr:
+        return None
+    return REPICK_DRIFT if operator_ramp_response(operator) >= REPICK_RAMP else None
+
 
 def _finish(volume, z, index, *, interpolation, window, median, threshold_db, fill, guide, support, step,
             peak_floor_db=PEAK_FLOOR_DB, fit=None, end_prominence=END_PROMINENCE,
@@ -1501,8 +1555,8 @@ def estimate_depth(
         (:func:`halo_repick`); if that peak passes the same tests on the curve with its halo
         slices lowered, it enters the fill with the weak confidence :data:`REPICK_WEIGHT`
         (``DepthResult.repicked``).  ``None`` disables; needs ``images``.
-        :func:`hdrsff.pipeline.reconstruct` uses it on HDR focus images only: on single-exposure
-        stacks its peaks were mostly wrong (the simulated chip with SML: 2 % within a slice).
+        :func:`hdrsff.pipeline.reconstruct` uses it on HDR focus images with operators that respond
+        to a smooth ramp only (:func:`repick_drift_for`).
 
     Returns
     -------
