@@ -1406,13 +1406,17 @@ def _finish(volume, z, index, *, interpolation, window, median, threshold_db, fi
     zz = _check_z(z, p)
     uniform = p < 3 or np.allclose(np.diff(zz), zz[1] - zz[0], rtol=1e-6, atol=0)
     z_fit = None if uniform else zz
+    # the first pass's per-pixel terms are kept for the halo re-pick's re-test only
+    keep = images is not None and halo_drift is not None and repick_drift is not None and p >= 3
     first: dict = {}
     if fit is None:
-        fit = _fit(volume, index, interpolation, z_fit, support, step, stash=first)
+        fit = _fit(volume, index, interpolation, z_fit, support, step, stash=first if keep else None)
     sub, sig, amp, valid, centre = fit
     amp_r = np.where(valid, amp, np.float32(0)).astype(np.float32)
     rel, bad = _fit_error(volume, centre, sig, amp_r)
     r = _reliability_of(rel, bad, window)
+    if not keep:
+        rel = bad = None
     thr = _adaptive_threshold(r, valid, threshold_db)
     peak = volume.max(axis=0) if peak is None else peak
     reliable = valid & (r >= thr)
