@@ -495,7 +495,7 @@ def test_halo_repick_finds_the_mould_under_the_fingers_halo(chip_small, operator
     vol = focus_volume_of(grey, operator, 9)
     kw = dict(window=9, guide=grey[t.hdr_stack.reference_index], images=grey, degree=D.operator_degree(operator))
     off = estimate_depth(vol, t.z_um, repick_drift=None, **kw)
-    on = estimate_depth(vol, t.z_um, **kw)
+    on = estimate_depth(vol, t.z_um, repick_drift=D.REPICK_DRIFT, **kw)
     assert off.repicked is None and on.repicked is not None
     np.testing.assert_array_equal(on.reliable, off.reliable)  # the re-picked are not called reliable
     rp = on.repicked
@@ -519,7 +519,7 @@ def test_halo_repick_test_equals_a_second_full_pass(chip_small, operator, unifor
     if not uniform:
         z = z + 0.15 * np.sin(np.arange(z.size)) * (z[1] - z[0])
     deg = D.operator_degree(operator)
-    got = estimate_depth(vol, z, window=9, images=grey, degree=deg, fill=False)
+    got = estimate_depth(vol, z, window=9, images=grey, degree=deg, fill=False, repick_drift=D.REPICK_DRIFT)
     first = estimate_depth(vol, z, window=9, images=grey, degree=deg, fill=False, repick_drift=None)
     state = D._halo_state(grey, first.index, 9, D.HALO_DRIFT, D.HALO_CONTRAST, D.HALO_MARGIN, None)
     cand = state.result() & (state.position() > D.REPICK_DRIFT)

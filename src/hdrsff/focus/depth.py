@@ -1400,7 +1400,7 @@ def _finish(volume, z, index, *, interpolation, window, median, threshold_db, fi
             peak_floor_db=PEAK_FLOOR_DB, fit=None, end_prominence=END_PROMINENCE,
             bimodal_ratio=BIMODAL_RATIO, images=None, degree: float = 1.0,
             halo_drift: float | None = HALO_DRIFT, images_to_ref=None, peak=None,
-            repick_drift: float | None = REPICK_DRIFT) -> DepthResult:
+            repick_drift: float | None = None) -> DepthResult:
     """Shared tail of :func:`estimate_depth` and the quad-tree: fit, R, threshold, gates, fill."""
     p = volume.shape[0]
     zz = _check_z(z, p)
@@ -1494,7 +1494,7 @@ def estimate_depth(
     degree: float = 1.0,
     halo_drift: float | None = HALO_DRIFT,
     images_to_ref=None,
-    repick_drift: float | None = REPICK_DRIFT,
+    repick_drift: float | None = None,
 ) -> DepthResult:
     """Depth map from a focus volume: argmax, sub-slice interpolation, reliability, fill.
 
@@ -1555,12 +1555,13 @@ def estimate_depth(
         how to resample a map of slice ``k`` there (``to_ref`` of :func:`halo`).
     repick_drift : float or None
         A halo peak whose window mean lies more than this fraction of its range from both
-        extremes (default :data:`REPICK_DRIFT`) is replaced by the curve's strongest non-halo peak
+        extremes (:data:`REPICK_DRIFT`, 0.3, is the value used) is replaced by the curve's strongest non-halo peak
         (:func:`halo_repick`); if that peak passes the same tests on the curve with its halo
         slices lowered, it enters the fill with the weak confidence :data:`REPICK_WEIGHT`
-        (``DepthResult.repicked``).  ``None`` disables; needs ``images``.
-        :func:`hdrsff.pipeline.reconstruct` uses it on HDR focus images with operators that respond
-        to a smooth ramp only (:func:`repick_drift_for`).
+        (``DepthResult.repicked``).  ``None`` (default) disables; needs ``images``.
+        :func:`hdrsff.pipeline.reconstruct` passes :func:`repick_drift_for` of its operator: on for
+        HDR focus images with operators that respond to a smooth ramp, off for the Laplacians
+        (the default SML), which it only cost.
 
     Returns
     -------

@@ -30,7 +30,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from .depth import PEAK_FLOOR_DB, REPICK_DRIFT, DepthResult, _check_volume, _finish, _take
+from .depth import PEAK_FLOOR_DB, DepthResult, _check_volume, _finish, _take
 
 __all__ = [
     "DEFAULT_MIN_BLOCK",
@@ -288,7 +288,7 @@ def quadtree_depth(
     images=None,
     degree: float = 1.0,
     images_to_ref=None,
-    repick_drift: float | None = REPICK_DRIFT,
+    repick_drift: float | None = None,
 ) -> DepthResult:
     """Depth from the quad-tree decision map, refined per pixel to sub-slice precision.
 
