@@ -261,8 +261,9 @@ def depth_map(grey: np.ndarray, z_um, operator: str, *, window: int = 9, referen
     (:func:`hdrsff.pipeline.focus_volume_of`) then :func:`estimate_depth`, with the defaults, the
     guide image (the reference slice), the focus images (for the halo gate) and the operator's
     homogeneity degree (for the peak floor, :func:`hdrsff.focus.depth.operator_degree`), as
-    :func:`hdrsff.pipeline.reconstruct` passes them; ``hdr=False`` (a single-exposure stack) without
-    the halo re-pick, as ``reconstruct`` does for such stacks."""
+    :func:`hdrsff.pipeline.reconstruct` passes them, with the halo re-pick where ``reconstruct`` makes
+    it (:func:`hdrsff.focus.depth.repick_drift_for`: HDR focus images and an operator that responds to
+    a smooth ramp; ``hdr=False`` for a single-exposure stack)."""
     from .focus.depth import operator_degree, repick_drift_for
     from .pipeline import focus_volume_of
 
