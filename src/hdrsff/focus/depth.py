@@ -355,9 +355,9 @@ def _half_from_width(width: np.ndarray) -> np.ndarray:
 
 
 def _auto_half(volume, index, pos, dzm, tp=None) -> np.ndarray:
+    """The adaptive half-width map of :func:`_fit` (``support="auto"``) for the curves at ``index``."""
     tp = _three_point(volume, index, pos, 1, True) if tp is None else tp
     return _half_from_width(_three_point_width(tp, dzm))
-
 
 END_MARGIN = 2.0
 """Furthest (slices) beyond a stack end that the centre of an end peak's Gaussian model may lie, for
@@ -1210,11 +1210,8 @@ def _retest(volume, index, pick, found, halo_p, floor, first: dict, *, z_fit, in
     refit = changed
     if support == "auto":
         pos, dzm = _positions(p, z_fit)
-        width = first.get("width")
-        if width is None:
-            width = _three_point_width(_three_point(volume, index, pos, 1, True), dzm)
         flat, cols, ix = columns(changed)
-        w2 = width.copy()
+        w2 = first["width"].copy()
         w2.reshape(-1)[flat] = _three_point_width(_three_point(cols, ix, pos, 1, True), dzm)[0]
         half2 = _half_from_width(w2)
         refit = changed | (half2 != first["half"])
@@ -1446,8 +1443,10 @@ def _finish(volume, z, index, *, interpolation, window, median, threshold_db, fi
                 pick, found, halo_p, low = halo_repick(volume, g, state, cand, to_ref=images_to_ref)
                 if found.any():
                     # the re-picked peaks get the whole test on their curves (halo slices lowered)
-                    if "half" not in first and support == "auto" and p >= 3:
-                        first["half"] = _auto_half(volume, index, *_positions(p, z_fit))
+                    if "half" not in first and support == "auto":  # a caller's own fit
+                        pos, dzm = _positions(p, z_fit)
+                        first["width"] = _three_point_width(_three_point(volume, index, pos, 1, True), dzm)
+                        first["half"] = _half_from_width(first["width"])
                     first.update(rel=rel, bad=bad, valid=valid, peak=peak)
                     repicked, sub_r = _retest(volume, index, pick, found, halo_p, low, first, z_fit=z_fit,
                                               interpolation=interpolation, support=support, step=step,
