@@ -291,6 +291,7 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
     from .focus import focus_volume, get_operator
     from .focus.depth import (EDGE_SIGMA_RANGE, POINT_OPERATORS, DepthResult, HaloState, aggregate_slice,
                               fill_unreliable, index_to_z)
+    from ._threads import workers
     from .merge import merge_bracket
     from .pipeline import Reconstruction, _Timer
     from .response import calibrate
@@ -329,7 +330,9 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
         nonlocal disp_best, disp_before, disp_after, disp_last
         with timer("focus"):
             f = focus_volume(focus_img[None], op.name, pw)[0]
-            f = aggregate_slice(f, focus_img, r, inv) if r > 0 else f
+            # the strips on two threads: the other stages need less than a core while slices arrive,
+            # and the tone mapper's last slices come at once at the end of the stack
+            f = aggregate_slice(f, focus_img, r, inv, threads=workers()) if r > 0 else f
             hm, hs = halo_state.statistics(focus_img)  # the halo test's window statistics, own grid
         with timer("align"):
             if align and k > 0:
