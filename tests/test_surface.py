@@ -247,3 +247,25 @@ def test_numpy_ply_writer_matches_trimesh(tmp_path):
     np.testing.assert_array_equal(back.visual.vertex_colors, ref.visual.vertex_colors)
     grey = write_ply(tmp_path / "b.ply", mesh_arrays(depth, mask=mask))
     assert len(trimesh.load(grey, process=False).faces) == len(ref.faces)
+
+
+@pytest.mark.parametrize("kw", [
+    dict(pixel_size_um=1.5, colour="rgb", mask="mask"),
+    dict(pixel_size_um=0.7, colour="grey", mask=None, flip_y=False),
+    dict(pixel_size_um=2.0, colour=None, mask="mask", step=3),
+    dict(pixel_size_um=1.0, colour="rgb", mask=None, decimate=120),
+])
+def test_direct_ply_writer_equals_mesh_arrays_then_write_ply(tmp_path, kw):
+    """write_surface_ply (what reconstruct writes) gives the bytes of write_ply(mesh_arrays(...)),
+    with masks, NaN depths, strides, decimation, both y conventions, grey / RGB / no colour."""
+    from hdrsff.surface import mesh_arrays, write_ply, write_surface_ply
+
+    rng = np.random.default_rng(7)
+    depth = rng.normal(50, 10, (23, 31)).astype(np.float32)
+    depth[3, 4] = np.nan
+    images = {"rgb": rng.random((23, 31, 3)).astype(np.float32), "grey": rng.random((23, 31)).astype(np.float32),
+              None: None}
+    kw = dict(kw, colour=images[kw["colour"]], mask=(rng.random((23, 31)) > 0.2) if kw["mask"] else None)
+    a = write_ply(tmp_path / "a.ply", mesh_arrays(depth, **kw)).read_bytes()
+    b = write_surface_ply(tmp_path / "b.ply", depth, **kw).read_bytes()
+    assert len(a) > 1000 and a == b
