@@ -428,3 +428,21 @@ def test_report_renders_in_headless_chromium(tmp_path, scene):
     if os.environ.get("HDRSFF_UPDATE_DOCS_IMG") == "1":
         DOCS_SCREENSHOT.parent.mkdir(parents=True, exist_ok=True)
         DOCS_SCREENSHOT.write_bytes(png.tobytes())
+
+
+def test_template_finished_later_equals_the_page(scene):
+    """write_outputs renders the page while the files are written and puts the timings and
+    summary.json in afterwards (report_template + finish_report): the same page as report_html
+    given those timings and that summary at once."""
+    from hdrsff.report import finish_report, report_template
+
+    early = dict(scene, timings={"load": 0.1}, summary={"input": scene["summary"]["input"]})
+    late_timings = dict(scene["timings"], write=0.3, mesh=0.2)
+    late_summary = dict(scene["summary"], timings_s=late_timings, outputs={"depth": "depth.tiff"})
+    template = report_template(**early)
+    assert "\x00" not in finish_report(template, late_timings, late_summary)
+    got = finish_report(template, late_timings, late_summary)
+    want = report_html(**dict(scene, timings=late_timings, summary=late_summary))
+    stamp = re.compile(r"generated [0-9T:-]+")
+    assert stamp.sub("", got) == stamp.sub("", want)
+    assert "&quot;mesh&quot;: 0.2" in got and "<td>write</td>" in got

@@ -681,16 +681,15 @@ def write_outputs(rec: Reconstruction, out_dir, *, save_radiance: bool = False,
         rec.params["pixel_size_um"] = float(pixel_size_um)
 
         def write_mesh_file():
-            from .surface import mesh_arrays, write_mesh, write_ply
+            from .surface import mesh_arrays, write_mesh, write_surface_ply
 
             t1 = time.perf_counter()
-            m = mesh_arrays(rec.depth, pixel_size_um=pixel_size_um, colour=rec.all_in_focus, mask=rec.mask,
-                            decimate=max_faces)
+            kw = dict(pixel_size_um=pixel_size_um, colour=rec.all_in_focus, mask=rec.mask, decimate=max_faces)
             target = out / f"surface.{mesh_format}"
             if mesh_format == "ply":  # NumPy writer: no trimesh import on the default path
-                done = write_ply(target, m)
+                done = write_surface_ply(target, rec.depth, **kw)
             else:
-                done = write_mesh(m.to_trimesh(), target, format=mesh_format)
+                done = write_mesh(mesh_arrays(rec.depth, **kw).to_trimesh(), target, format=mesh_format)
             rec.timings["mesh"] = time.perf_counter() - t1
             return {"surface": done}
 
@@ -699,40 +698,53 @@ def write_outputs(rec: Reconstruction, out_dir, *, save_radiance: bool = False,
 
             return {"x3p": write_x3p(out / "surface.x3p", rec.depth, pixel_size_um=pixel_size_um, mask=rec.mask)}
 
-        # the files are independent, and their encoders (zlib, PNG, NumPy) release the GIL: write them at once
-        jobs = [
+        early = (dict(rec.timings), rec.summary()) if report else None  # before the jobs time themselves in
+
+        def report_page():
+            # rendered while the files are written (its timings and summary sections are put in
+            # once those are known, hdrsff.report.finish_report)
+            from .report import report_template
+
+            t1 = time.perf_counter()
+            hdr = rec.hdr
+            page = report_template(
+                depth_um=rec.depth, all_in_focus=rec.all_in_focus, reliability=rec.reliability, mask=rec.mask,
+                z_um=rec.stack.z, params=rec.params, timings=early[0], summary=early[1],
+                pixel_size_um=pixel_size_um, response=None if hdr is None else hdr.response,
+                bracket=None if hdr is None else hdr.thumbnail,
+                exposures_s=None if hdr is None else hdr.exposures_s[rec.stack.reference_index],
+            )
+            return page, time.perf_counter() - t1
+
+        # the files are independent, and their encoders (zlib, PNG, NumPy) release the GIL: write them at
+        # once, the longest (mesh, report) first
+        jobs = ([write_mesh_file] if mesh else []) + [
             lambda: write_height_tiff(paths["depth"], rec.depth, pixel_size_um),  # float32 um, with the pixel size
             lambda: hio.write_tiff(paths["reliability"], rec.reliability, description="hdrsff reliability (dB)"),
             lambda: hio.write_png(paths["mask"], np.where(rec.mask, 255, 0).astype(np.uint8)),
             lambda: hio.write_png(paths["all_in_focus"], _to_uint(rec.all_in_focus, bits)),
             lambda: _write_hdr_extras(rec, out, save_radiance, save_tonemapped),
-        ] + ([write_mesh_file] if mesh else []) + ([write_x3p_file] if x3p else [])
+        ] + ([write_x3p_file] if x3p else [])
         with ThreadPoolExecutor(workers()) as ex:
+            page_job = ex.submit(report_page) if report else None
             futures = [ex.submit(job) for job in jobs]
             for fut in futures:
                 got = fut.result()
                 if isinstance(got, dict):
                     paths.update(got)
-        rec.timings["write"] = time.perf_counter() - t0
-        summary = rec.summary()
-        summary["outputs"] = {k: p.name for k, p in paths.items()}
-        if rec.hdr is not None and rec.hdr.response is not None:
-            summary["response_log_exposure"] = rec.hdr.response.log_exposure.tolist()
-        hio.write_json(paths["summary"], summary)
-        if report:
-            from .report import write_report
+            rec.timings["write"] = time.perf_counter() - t0
+            summary = rec.summary()
+            summary["outputs"] = {k: p.name for k, p in paths.items()}
+            if rec.hdr is not None and rec.hdr.response is not None:
+                summary["response_log_exposure"] = rec.hdr.response.log_exposure.tolist()
+            hio.write_json(paths["summary"], summary)
+            if page_job is not None:
+                from .report import finish_report, write_page
 
-            t1 = time.perf_counter()
-            hdr = rec.hdr
-            paths["report"] = write_report(
-                out / "report.html", depth_um=rec.depth, all_in_focus=rec.all_in_focus,
-                reliability=rec.reliability, mask=rec.mask, z_um=rec.stack.z, params=rec.params,
-                timings=rec.timings, summary=summary, pixel_size_um=pixel_size_um,
-                response=None if hdr is None else hdr.response,
-                bracket=None if hdr is None else hdr.thumbnail,
-                exposures_s=None if hdr is None else hdr.exposures_s[rec.stack.reference_index],
-            )
-            rec.timings["report"] = time.perf_counter() - t1
+                page, secs = page_job.result()
+                t1 = time.perf_counter()
+                paths["report"] = write_page(out / "report.html", finish_report(page, rec.timings, summary))
+                rec.timings["report"] = secs + time.perf_counter() - t1
     except OSError as e:
         raise HdrsffError(f"{out}: cannot write outputs ({e.strerror or e})") from None
     return paths

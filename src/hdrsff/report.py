@@ -657,8 +657,9 @@ def _table(rows, head, cls="") -> str:
 def report_html(*, depth_um, all_in_focus, reliability=None, mask=None, z_um=None, params=None, timings=None,
                 summary=None, response=None, bracket=None, exposures_s=None, title="hdrsff reconstruction",
                 pixel_size_um=1.0, max_surface_points=250_000, z_exaggeration=None,
-                max_bytes=MAX_BYTES) -> str:
-    """The report page as a string (see :func:`write_report`, which writes it to a file)."""
+                max_bytes=MAX_BYTES, template: bool = False) -> str:
+    """The report page as a string (see :func:`write_report`, which writes it to a file).
+    ``template``: see :func:`report_template`."""
     depth = np.asarray(depth_um, np.float32)
     if depth.ndim != 2 or depth.size == 0:
         raise ValueError(f"depth_um must be a non-empty 2-D array, got shape {depth.shape}")
@@ -716,12 +717,43 @@ def report_html(*, depth_um, all_in_focus, reliability=None, mask=None, z_um=Non
     )
     del fin
     max_side, n_surf = _MAX_IMAGE_SIDE, int(max_surface_points)
+    late = _late_sections(timings, summary)
     while True:
         page = _encoded(_render, depth, aif, rel, msk, z_um, params, timings, summary, response, bracket,
                         exposures_s, title, float(pixel_size_um), n_surf, z_exaggeration, max_side, ctx)
-        if len(page.encode("utf-8")) <= max_bytes or (max_side <= 160 and n_surf <= 2000):
-            return page
+        # a template reserves the late sections' share twice: finish_report's may be a little longer
+        size = len(page.encode("utf-8")) + (2 if template else 1) * len(late.encode("utf-8"))
+        if size <= max_bytes or (max_side <= 160 and n_surf <= 2000):
+            return page if template else page.replace(_LATE, late, 1)
         max_side, n_surf = max(160, int(max_side * 0.7)), max(2000, int(n_surf * 0.7))
+
+
+def report_template(**kw) -> str:
+    """:func:`report_html` (same arguments) without its timings and summary sections: a page for
+    :func:`finish_report` to complete once those are known.  ``write_outputs`` renders it while the
+    other outputs are written, and times them into the finished page."""
+    return report_html(**kw, template=True)
+
+
+def finish_report(template: str, timings=None, summary=None) -> str:
+    """The page of :func:`report_template` with its timings and summary.json sections."""
+    summary = dict(summary) if summary else {}
+    if timings is None and isinstance(summary.get("timings_s"), dict):
+        timings = summary["timings_s"]
+    return template.replace(_LATE, _late_sections(dict(timings or {}), summary), 1)
+
+
+def write_page(path, page: str) -> Path:
+    """Write a report page atomically (:func:`hdrsff.io.atomic_path`); returns the path."""
+    from .io import atomic_path
+
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        try:
+            tmp.write_bytes(page.encode("utf-8"))
+        except OSError as err:
+            raise HdrsffError(f"{path}: cannot write the report ({err.strerror or err})") from None
+    return path
 
 
 def _render(depth, aif, rel, msk, z_um, params, timings, summary, response, bracket, exposures_s,
@@ -850,6 +882,18 @@ def _render(depth, aif, rel, msk, z_um, params, timings, summary, response, brac
     parts += ['<section id="parameters"><h2>Parameters</h2>',
               _table(prow, ["parameter", "value"], "params") if prow else '<p class="note">none given</p>',
               "</section>"]
+    parts.append(_LATE)  # the timings and summary.json: report_html / finish_report put them in
+    parts += ["</main>", f"<script>{_LOADER}</script>", "</body></html>"]
+    return "\n".join(parts)
+
+
+_LATE = "\x00late\x00"
+
+
+def _late_sections(timings, summary) -> str:
+    """The timings and summary.json sections of the page (the last to be known: the outputs are
+    timed while the rest of the page is rendered, :func:`report_template`)."""
+    parts: list = []
     if timings:
         tvals = [(str(k), float(v)) for k, v in timings.items()]
         total = sum(v for _, v in tvals)
@@ -865,7 +909,6 @@ def _render(depth, aif, rel, msk, z_um, params, timings, summary, response, brac
     if summary:
         parts += ['<section id="summary"><h2>Summary</h2><details><summary>summary.json</summary><pre>',
                   html.escape(json.dumps(summary, indent=2, default=_json_default)), "</pre></details></section>"]
-    parts += ["</main>", f"<script>{_LOADER}</script>", "</body></html>"]
     return "\n".join(parts)
 
 
@@ -925,16 +968,8 @@ def write_report(path, *, depth_um, all_in_focus, reliability=None, mask=None, z
     HdrsffError
         The file cannot be written.
     """
-    from .io import atomic_path
-
     page = report_html(depth_um=depth_um, all_in_focus=all_in_focus, reliability=reliability, mask=mask,
                        z_um=z_um, params=params, timings=timings, summary=summary, response=response,
                        bracket=bracket, exposures_s=exposures_s, title=title, pixel_size_um=pixel_size_um,
                        max_surface_points=max_surface_points, z_exaggeration=z_exaggeration)
-    path = Path(path)
-    with atomic_path(path) as tmp:
-        try:
-            tmp.write_bytes(page.encode("utf-8"))
-        except OSError as err:
-            raise HdrsffError(f"{path}: cannot write the report ({err.strerror or err})") from None
-    return path
+    return write_page(path, page)
