@@ -1406,35 +1406,52 @@ def _finish(volume, z, index, *, interpolation, window, median, threshold_db, fi
     # the first pass's per-pixel terms are kept for the halo re-pick's re-test only
     keep = images is not None and halo_drift is not None and repick_drift is not None and p >= 3
     first: dict = {}
-    if fit is None:
-        fit = _fit(volume, index, interpolation, z_fit, support, step, stash=first if keep else None)
-    sub, sig, amp, valid, centre = fit
-    amp_r = np.where(valid, amp, np.float32(0)).astype(np.float32)
-    rel, bad = _fit_error(volume, centre, sig, amp_r)
-    r = _reliability_of(rel, bad, window)
-    if not keep:
-        rel = bad = None
-    thr = _adaptive_threshold(r, valid, threshold_db)
-    peak = volume.max(axis=0) if peak is None else peak
-    reliable = valid & (r >= thr)
     index = np.asarray(index)
-    med = median_z(volume) if p >= 3 and (end_prominence is not None or bimodal_ratio is not None) else None
+    want_med = p >= 3 and (end_prominence is not None or bimodal_ratio is not None)
+    want_halo = images is not None and halo_drift is not None and p >= 3
+    if want_halo:
+        g = np.asarray(images)
+        if g.shape != volume.shape:
+            raise ValueError(f"images {g.shape} must have the focus volume's shape {volume.shape}")
+
+    def floor_gates():  # the curves' median and the bimodality gate: they need the argmax only
+        med = median_z(volume)
+        bim = bimodal(volume, index, bimodal_ratio, median=med) if bimodal_ratio is not None else None
+        return med, bim
+
+    # the gates that need only the argmax run on threads while the peak is fitted (each of them,
+    # and the fit, is threaded by rows as well: together they keep both cores busy)
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(2, thread_name_prefix="hdrsff-gates") as ex:
+        gates = ex.submit(floor_gates) if want_med else None
+        halo_job = ex.submit(_halo_state, g, index, window, halo_drift, HALO_CONTRAST, HALO_MARGIN,
+                             images_to_ref) if want_halo else None
+        if fit is None:
+            fit = _fit(volume, index, interpolation, z_fit, support, step, stash=first if keep else None)
+        sub, sig, amp, valid, centre = fit
+        amp_r = np.where(valid, amp, np.float32(0)).astype(np.float32)
+        rel, bad = _fit_error(volume, centre, sig, amp_r)
+        r = _reliability_of(rel, bad, window)
+        if not keep:
+            rel = bad = None
+        thr = _adaptive_threshold(r, valid, threshold_db)
+        peak = volume.max(axis=0) if peak is None else peak
+        med, bim = gates.result() if gates is not None else (None, None)
+        state = halo_job.result() if halo_job is not None else None
+    reliable = valid & (r >= thr)
     if end_prominence is not None and p >= 3:
         end = (index == 0) | (index == p - 1)
         if end.any():
             reliable &= ~end | (peak >= np.float32(end_prominence) * med)
-    if bimodal_ratio is not None and p >= 3:
-        reliable &= ~bimodal(volume, index, bimodal_ratio, median=med)
+    if bim is not None:
+        reliable &= ~bim
     if peak_floor_db is not None and reliable.any():
         # the floor is in dB of image contrast: k times that on a focus value of degree k
         ref = float(np.percentile(peak, 90))
         reliable &= peak >= np.float32(ref * 10.0 ** (-float(peak_floor_db) * _degree(degree) / 20.0))
     repicked = None
-    if images is not None and halo_drift is not None and p >= 3 and reliable.any():
-        g = np.asarray(images)
-        if g.shape != volume.shape:
-            raise ValueError(f"images {g.shape} must have the focus volume's shape {volume.shape}")
-        state = _halo_state(g, index, window, halo_drift, HALO_CONTRAST, HALO_MARGIN, images_to_ref)
+    if state is not None and reliable.any():
         hal = state.result()
         reliable &= ~hal
         if repick_drift is not None:
