@@ -192,6 +192,12 @@ def test_cli_reconstruct_and_errors(cone, tmp_path):
     r = subprocess.run(exe + ["reconstruct", str(man), "--out", str(tmp_path / "o3"), "--window", "4"],
                        capture_output=True, text=True)
     assert r.returncode != 0 and "window" in r.stderr and "Traceback" not in r.stderr
+    # a usage error (typer reports it through click, or its own copy of click): its message, exit 2
+    r = subprocess.run(exe + ["reconstruct", str(man), "--out", str(tmp_path / "o3"), "--no-such-flag"],
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and "no-such-flag" in r.stderr and "Traceback" not in r.stderr, r.stderr
+    r = subprocess.run(exe + ["reconstruct"], capture_output=True, text=True)
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
 
 
 def test_cli_info(cone):

@@ -387,15 +387,26 @@ def main(argv=None):
         err.print("interrupted")
         sys.exit(130)
     except Exception as e:  # click usage errors and the like
-        import click
-
-        if isinstance(e, click.exceptions.ClickException):
+        if isinstance(e, _click_exception()):
             e.show()
             sys.exit(e.exit_code)
-        if isinstance(e, click.exceptions.Abort):
+        if isinstance(e, typer.Abort):
             sys.exit(1)
         raise
     sys.exit(0)
+
+
+def _click_exception() -> type:
+    """click's ``ClickException`` (usage errors: an unknown option, a missing argument): from
+    click, or from the copy that typer >= 0.20 carries instead of depending on click."""
+    try:
+        from click.exceptions import ClickException
+    except ImportError:
+        try:
+            from typer._click.exceptions import ClickException
+        except ImportError:  # pragma: no cover - neither layout
+            return ()
+    return ClickException
 
 
 if __name__ == "__main__":
