@@ -126,10 +126,13 @@ def focus_features(volume, eps_rel: float = 1e-6) -> tuple[np.ndarray, np.ndarra
     peak : (H, W) intp
         ``argmax_k FM_k``, the coarse depth as a slice index (first maximum on ties).
     """
+    from .focus.depth import argmax_z
+
     v = _check_volume(volume)
-    vmax = v.max(axis=0).astype(np.float32)
+    idx, vmax = argmax_z(v)  # np.argmax along the strided first axis is 3x slower
+    vmax = vmax.astype(np.float32, copy=False)
+    peak = idx.astype(np.intp) if not np.isnan(vmax).any() else np.argmax(v, axis=0)  # NaN: NumPy's rule
     vmean = v.mean(axis=0, dtype=np.float32)
-    peak = np.argmax(v, axis=0)
     top = float(vmax.max()) if vmax.size else 0.0
     eps = np.float32(max(eps_rel * top, np.finfo(np.float32).tiny))
     f1 = np.log(np.maximum(vmax, 0.0) + eps).astype(np.float32)
