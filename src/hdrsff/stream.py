@@ -33,6 +33,7 @@ import cv2
 import numpy as np
 
 from . import io as hio
+from ._threads import pmap
 from .errors import HdrsffError
 
 __all__ = ["StreamingDepth", "reconstruct_stream", "follow", "stack_slices"]
@@ -135,7 +136,7 @@ def stack_slices(stack: "hio.Stack") -> Iterator[_Arrived]:
 
 
 def follow(source, *, z_step: float | None = None, bracket: int = 1, pattern: str | None = None,
-           slices: int | None = None, timeout_s: float = 10.0, poll_s: float = 0.05) -> Iterator[_Arrived]:
+           slices: int | None = None, timeout_s: float = 10.0, poll_s: float = 0.02) -> Iterator[_Arrived]:
     """Watch an acquisition that is still being written and yield each slice once it is complete.
 
     ``source`` is a CSV manifest (formats.md) that grows by rows, or a folder of images (natural
@@ -174,7 +175,7 @@ def follow(source, *, z_step: float | None = None, bracket: int = 1, pattern: st
             idle = time.monotonic() - idle_since > timeout_s
             if not (final or idle) or not stable([f.source for f in frames]):
                 break
-            arrays = [hio.read_image(f.source) for f in frames]
+            arrays = pmap(hio.read_image, [f.source for f in frames], 2)  # the bracket decoded two at a time
             order = np.argsort([f.exposure_s if f.exposure_s is not None else 0 for f in frames], kind="stable")
             frames = [frames[i] for i in order]
             arrays = [arrays[i] for i in order]
@@ -325,21 +326,29 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
     disp_best = disp_before = disp_after = disp_last = None
     shape = channels = dtype = None
 
-    def measure(k: int, display: np.ndarray, focus_img: np.ndarray):
-        """Focus map of slice k (own grid) -> slice-0 grid -> running state; display likewise."""
-        nonlocal disp_best, disp_before, disp_after, disp_last
+    def focus_maps(item):
+        """Focus map and halo statistics of slice k on its own grid, then with its display image
+        onto the slice-0 grid (a stage of its own: the next slice's are computed while this thread's
+        consumer folds the last ones into the running state)."""
+        k, sl, m_k, info, display, focus_img = item
         with timer("focus"):
             f = focus_volume(focus_img[None], op.name, pw)[0]
             # the strips on two threads: the other stages need less than a core while slices arrive,
             # and the tone mapper's last slices come at once at the end of the stack
             f = aggregate_slice(f, focus_img, r, inv, threads=workers()) if r > 0 else f
             hm, hs = halo_state.statistics(focus_img)  # the halo test's window statistics, own grid
-        with timer("align"):
-            if align and k > 0:
-                f = warp_slice(f, maps[k], shape, interpolation=cv2.INTER_LINEAR, clip=False)
-                hm = warp_slice(hm, maps[k], shape, interpolation=cv2.INTER_LINEAR, clip=False)
-                hs = warp_slice(hs, maps[k], shape, interpolation=cv2.INTER_LINEAR, clip=False)
-                display = warp_slice(display, maps[k], shape, interpolation=cv2.INTER_CUBIC)
+        if align and k > 0:
+            with timer("align"):
+                shp = geom["shape"]
+                f = warp_slice(f, m_k, shp, interpolation=cv2.INTER_LINEAR, clip=False)
+                hm = warp_slice(hm, m_k, shp, interpolation=cv2.INTER_LINEAR, clip=False)
+                hs = warp_slice(hs, m_k, shp, interpolation=cv2.INTER_LINEAR, clip=False)
+                display = warp_slice(display, m_k, shp, interpolation=cv2.INTER_CUBIC)
+        return [(k, sl, m_k, info, display, f, hm, hs)]
+
+    def measure(k: int, display: np.ndarray, f: np.ndarray, hm: np.ndarray, hs: np.ndarray):
+        """Slice k's focus map (slice-0 grid) -> the running state; its display image likewise."""
+        nonlocal disp_best, disp_before, disp_after, disp_last
         with timer("depth"):
             was_prev = state.index == k - 1 if k > 0 else None
             new = state.push(f, arrived[k].z_um)
@@ -356,7 +365,8 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
                 np.copyto(disp_after, d3, where=new[..., None])
             disp_last = d3
 
-    # a pipeline of threads: read/decode -> merge (2) -> register -> tone map -> (this thread) focus + depth
+    # a pipeline of threads: read/decode -> merge (2) -> register -> tone map -> focus maps -> (this thread)
+    # the running depth state
     import threading
 
     geom: dict = {}
@@ -439,20 +449,21 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
     stage = _stage_pool(stage, merge, 2)  # brackets merged two at a time, in order
     stage = _stage(stage, register)
     stage = _stage(stage, tone, tone_finish)
+    stage = _stage(stage, focus_maps)
     n = 0
     while True:
         with timer("wait"):
             item = next(stage, None)
         if item is None:
             break
-        j, sl, m_j, info, v, g = item
+        j, sl, m_j, info, v, f, hm, hs = item
         if j == 0:
             shape, dtype, channels = geom["shape"], geom["dtype"], geom["channels"]
         arrived.append(sl)
         maps.append(m_j)
         if info is not None:
             pairs.append(info)
-        measure(j, v, g)
+        measure(j, v, f, hm, hs)
         n += 1
         progress("streaming", n, n)
     response = resp_box[0]
