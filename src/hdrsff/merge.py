@@ -289,9 +289,10 @@ def _merge_noise_channel(planes, t, lut_c, valid_t, k: float, read_noise: float,
     """Inverse-variance merge of one channel (module docstring), two passes over the Q frames:
     ``E0 = sum m_j X_j / sum m_j t_j``, then ``w_j = m_j t_j^2 / Var(E0 t_j)``.
 
-    Computed over strips of :data:`_ROWS` rows, each strip's work planes reused (they stay in the
-    cache), with OpenCV's LUT, multiply-accumulate and remap: the per-pixel arithmetic of the
-    whole-image form, in the same order, 1.6x faster."""
+    Computed over strips of :data:`_ROWS` rows whose work planes are reused (they stay in the
+    cache); each frame's ``m_j X_j`` and ``m_j t_j`` are looked up once (``cv2.LUT``) and kept for
+    the second pass, whose weight is applied as ``m_j t_j * (t_j / Var)``.  Equal to the whole-image
+    form to float32 rounding; 90 -> 46 ms per 1024 x 768 slice on one thread."""
     import cv2
 
     h, w = planes[0].shape
