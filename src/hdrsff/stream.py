@@ -328,14 +328,12 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
 
     def focus_maps(item):
         """Focus map and halo statistics of slice k on its own grid, then with its display image
-        onto the slice-0 grid (a stage of its own: the next slice's are computed while this thread's
-        consumer folds the last ones into the running state)."""
+        onto the slice-0 grid (a stage of its own, on two threads: the next slices' are computed
+        while the consumer folds the last ones into the running state)."""
         k, sl, m_k, info, display, focus_img = item
         with timer("focus"):
             f = focus_volume(focus_img[None], op.name, pw)[0]
-            # the strips on two threads: the other stages need less than a core while slices arrive,
-            # and the tone mapper's last slices come at once at the end of the stack
-            f = aggregate_slice(f, focus_img, r, inv, threads=workers()) if r > 0 else f
+            f = aggregate_slice(f, focus_img, r, inv) if r > 0 else f
             hm, hs = halo_state.statistics(focus_img)  # the halo test's window statistics, own grid
         if align and k > 0:
             with timer("align"):
@@ -449,7 +447,8 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
     stage = _stage_pool(stage, merge, 2)  # brackets merged two at a time, in order
     stage = _stage(stage, register)
     stage = _stage(stage, tone, tone_finish)
-    stage = _stage(stage, focus_maps)
+    # two slices at a time: the tone mapper's last slices come at once at the end of the stack
+    stage = _stage_pool(stage, focus_maps, workers())
     n = 0
     while True:
         with timer("wait"):
@@ -584,7 +583,7 @@ def _stage_pool(items, fn, workers: int = 2):
     from concurrent.futures import ThreadPoolExecutor
 
     def run():
-        with ThreadPoolExecutor(workers, thread_name_prefix="hdrsff-merge") as ex:
+        with ThreadPoolExecutor(workers, thread_name_prefix="hdrsff-stage") as ex:
             pending: deque = deque()
             for it in items:
                 pending.append(ex.submit(fn, it))
