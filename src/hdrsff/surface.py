@@ -324,38 +324,42 @@ def write_surface_ply(path, depth_um, *, pixel_size_um: float = 1.0, colour=None
     index[vflat] = np.arange(n_v, dtype=np.int32)
     cflat = np.flatnonzero(cell)  # on the (h - 1, w - 1) grid of cells
     p = cflat + cflat // (w - 1)  # the cell's (row, col) corner on the (h, w) grid
-    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
     props = ["property float x", "property float y", "property float z"]
     if colour is not None:
-        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1"), ("alpha", "u1")]
         props += ["property uchar red", "property uchar green", "property uchar blue", "property uchar alpha"]
-    vert = np.empty(n_v, dtype=fields)
+    # the records as plain little-endian arrays (structured dtypes would keep the GIL held: the
+    # report is rendered on another thread meanwhile): vertices x, y, z float32 (+ RGBA bytes)
+    vert = np.empty((n_v, 4 if colour is not None else 3), "<f4")
     vr, vc = np.divmod(vflat, w)
-    vert["x"] = cols[vc] * px
-    vert["y"] = ((H - 1 - rows[vr]) if flip_y else rows[vr]) * px
-    vert["z"] = np.asarray(sub, np.float64).reshape(-1)[vflat] if sub.dtype != np.float32 else sub.reshape(-1)[vflat]
+    vert[:, 0] = cols[vc] * px
+    vert[:, 1] = ((H - 1 - rows[vr]) if flip_y else rows[vr]) * px
+    vert[:, 2] = np.asarray(sub, np.float64).reshape(-1)[vflat] if sub.dtype != np.float32 else sub.reshape(-1)[vflat]
     if colour is not None:
-        rgba = _vertex_colours(colour, (H, W))[rows[vr], cols[vc]]
-        vert["red"], vert["green"], vert["blue"], vert["alpha"] = rgba[:, 0], rgba[:, 1], rgba[:, 2], rgba[:, 3]
+        rgba = _vertex_colours(colour, (H, W))[rows[vr], cols[vc]]  # (n_v, 4) uint8
+        vert.view(np.uint8).reshape(n_v, 16)[:, 12:] = rgba
     del vr, vc
-    face = np.empty(2 * p.size, dtype=[("n", "u1"), ("v", "<i4", (3,))])
-    face["n"] = 3
-    fv = face["v"]
+    # faces: a count byte (3) and three little-endian int32 indices, 13 bytes each
+    m = 2 * p.size
+    idx = np.empty((m, 3), "<i4")
     a, b, d, e = index[p], index[p + w], index[p + w + 1], index[p + 1]
     first, second = ((a, b, d), (a, d, e)) if flip_y else ((a, d, b), (a, e, d))
     for k in range(3):
-        fv[0::2, k] = first[k]
-        fv[1::2, k] = second[k]
+        idx[0::2, k] = first[k]
+        idx[1::2, k] = second[k]
+    face = np.empty((m, 13), np.uint8)
+    face[:, 0] = 3
+    face[:, 1:] = idx.view(np.uint8).reshape(m, 12)
+    del idx
     header = "\n".join(["ply", "format binary_little_endian 1.0", "comment hdrsff surface, micrometres",
-                        f"element vertex {n_v}", *props, f"element face {face.size}",
+                        f"element vertex {n_v}", *props, f"element face {m}",
                         "property list uchar int vertex_indices", "end_header"]) + "\n"
     path = Path(path)
     with atomic_path(path) as tmp:
         try:
             with open(tmp, "wb") as fh:
                 fh.write(header.encode("ascii"))
-                fh.write(memoryview(vert).cast("B"))
-                fh.write(memoryview(face).cast("B"))
+                fh.write(memoryview(vert.reshape(-1).view(np.uint8)))
+                fh.write(memoryview(face.reshape(-1)))
         except OSError as err:
             raise HdrsffError(f"{path}: cannot write ({err.strerror or err})") from None
     return path
