@@ -717,14 +717,15 @@ def write_outputs(rec: Reconstruction, out_dir, *, save_radiance: bool = False,
             return page, time.perf_counter() - t1
 
         # the files are independent, and their encoders (zlib, PNG, NumPy) release the GIL: write them at
-        # once, the longest (mesh, report) first
-        jobs = ([write_mesh_file] if mesh else []) + [
+        # once -- the report page on one thread, the maps (depth.tiff first: what a user waits for) and
+        # then the mesh on the other
+        jobs = [
             lambda: write_height_tiff(paths["depth"], rec.depth, pixel_size_um),  # float32 um, with the pixel size
             lambda: hio.write_tiff(paths["reliability"], rec.reliability, description="hdrsff reliability (dB)"),
             lambda: hio.write_png(paths["mask"], np.where(rec.mask, 255, 0).astype(np.uint8)),
             lambda: hio.write_png(paths["all_in_focus"], _to_uint(rec.all_in_focus, bits)),
             lambda: _write_hdr_extras(rec, out, save_radiance, save_tonemapped),
-        ] + ([write_x3p_file] if x3p else [])
+        ] + ([write_mesh_file] if mesh else []) + ([write_x3p_file] if x3p else [])
         with ThreadPoolExecutor(workers()) as ex:
             page_job = ex.submit(report_page) if report else None
             futures = [ex.submit(job) for job in jobs]
