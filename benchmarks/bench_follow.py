@@ -6,8 +6,9 @@ The metal screw (14 slices x 5 exposures) is simulated once; then a writer threa
 at ``--fps`` frames per second (each frame's PNG copied, then, when a slice's bracket is complete, its manifest
 rows appended), while ``hdrsff reconstruct LIVE/manifest.csv --follow --slices 14`` runs as a separate process
 from the first frame on.  Printed: the acquisition time, when the process finished, and the **latency** from the
-last frame to the finished outputs (every file of formats.md written); for comparison the same process on the
-complete stack (``--stream`` and defaults) started after the last frame.
+last frame to the finished outputs (every file of formats.md written), and when depth.tiff was written; for
+comparison the same process on the complete stack (``--stream`` and defaults) and the OpenCV-only peer of
+``bench_hdr.py``, started after the last frame, and the ratios of the latencies to the peer's time.
 """
 from __future__ import annotations
 
@@ -57,6 +58,7 @@ def main() -> None:
                 with open(live / "manifest.csv", "a") as fh:
                     fh.writelines(rs)
             done["last_frame"] = time.perf_counter()
+            done["last_frame_wall"] = time.time()
 
         cmd = [sys.executable, "-m", "hdrsff", "reconstruct", str(live / "manifest.csv"), "--out", str(tmp / "out"),
                "--follow", "--slices", str(len(by_z)), "-q"]
@@ -69,13 +71,27 @@ def main() -> None:
         acq_s = done["last_frame"] - t_start
         print(f"screw {args.width}x{args.height}, {n_frames} frames written at {args.fps:g} frames/s: "
               f"acquisition {acq_s:.2f} s")
+        depth_at = (tmp / "out" / "depth.tiff").stat().st_mtime - done["last_frame_wall"]
         print(f"--follow   : finished {t_end - t_start:.2f} s after the first frame, "
-              f"latency after the last frame {t_end - done['last_frame']:.2f} s")
+              f"latency after the last frame {t_end - done['last_frame']:.2f} s "
+              f"(depth.tiff written {depth_at:.2f} s after it)")
+        runs = {}
         for label, extra in (("--stream", ["--stream"]), ("defaults", [])):
             t0 = time.perf_counter()
             subprocess.run([sys.executable, "-m", "hdrsff", "reconstruct", str(src / "manifest.csv"), "--out",
                             str(tmp / f"out-{label}"), "-q", *extra], check=True)
-            print(f"{label:11s}: {time.perf_counter() - t0:.2f} s when started after the last frame")
+            runs[label] = time.perf_counter() - t0
+            print(f"{label:11s}: {runs[label]:.2f} s when started after the last frame")
+        from bench_hdr import HERE, PEER  # the OpenCV-only peer of benchmarks/bench_hdr.py
+
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, "-c", PEER.format(here=str(HERE), man=str(src / "manifest.csv"),
+                                                          folder=str(src), out=str(tmp / "peer.npy"))], check=True)
+        peer = time.perf_counter() - t0
+        latency = t_end - done["last_frame"]
+        print(f"peer       : {peer:.2f} s when started after the last frame (OpenCV-only, bench_hdr.py)")
+        print(f"after the last frame, --follow / peer: {latency / peer:.2f} (all outputs), "
+              f"{depth_at / peer:.2f} (depth.tiff)")
 
 
 if __name__ == "__main__":
