@@ -1,6 +1,6 @@
 """Keeping up with the camera: ``hdrsff reconstruct --follow`` on an acquisition written at camera speed.
 
-Run: ``.venv/bin/python benchmarks/bench_follow.py [--fps 20] [--width 1024 --height 768]``.
+Run: ``.venv/bin/python benchmarks/bench_follow.py [--fps 20] [--width 1024 --height 768] [--timeline]``.
 
 The metal screw (14 slices x 5 exposures) is simulated once; then a writer thread "acquires" it into a new folder
 at ``--fps`` frames per second (each frame's PNG copied, then, when a slice's bracket is complete, its manifest
@@ -27,6 +27,9 @@ def main() -> None:
     ap.add_argument("--fps", type=float, default=20.0)
     ap.add_argument("--width", type=int, default=1024)
     ap.add_argument("--height", type=int, default=768)
+    ap.add_argument("--timeline", action="store_true",
+                    help="also print when each stage ran, slice by slice (benchmarks/trace_stream.py; the "
+                         "process then exits through the interpreter's teardown, a little later)")
     args = ap.parse_args()
     from hdrsff.simulate import simulate, write_acquisition
 
@@ -60,7 +63,9 @@ def main() -> None:
             done["last_frame"] = time.perf_counter()
             done["last_frame_wall"] = time.time()
 
-        cmd = [sys.executable, "-m", "hdrsff", "reconstruct", str(live / "manifest.csv"), "--out", str(tmp / "out"),
+        log = tmp / "timeline.txt"
+        runner = [str(Path(__file__).with_name("trace_stream.py")), str(log)] if args.timeline else ["-m", "hdrsff"]
+        cmd = [sys.executable, *runner, "reconstruct", str(live / "manifest.csv"), "--out", str(tmp / "out"),
                "--follow", "--slices", str(len(by_z)), "-q"]
         t_start = time.perf_counter()
         cam = threading.Thread(target=camera)
@@ -75,6 +80,11 @@ def main() -> None:
         print(f"--follow   : finished {t_end - t_start:.2f} s after the first frame, "
               f"latency after the last frame {t_end - done['last_frame']:.2f} s "
               f"(depth.tiff written {depth_at:.2f} s after it)")
+        if args.timeline:
+            from trace_stream import table
+
+            print("timeline, seconds after the last frame:")
+            print(table(str(log), done["last_frame_wall"]))
         runs = {}
         for label, extra in (("--stream", ["--stream"]), ("defaults", [])):
             t0 = time.perf_counter()
