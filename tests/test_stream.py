@@ -181,3 +181,46 @@ def test_stream_rejects_bad_options_in_one_line(acquisition):
                     ({"window": 4}, "odd")):
         with pytest.raises(HdrsffError, match=msg):
             reconstruct_stream(stack_slices(st), **kw)
+
+
+def test_pool_stage_passes_each_result_on_without_waiting_for_more_input():
+    """A pool stage (the merge, the focus maps) gives out result k as soon as it is done: the input
+    that follows it is produced only once result k has been received (a camera that waits for
+    nothing, here the test), which would deadlock a stage that waits for later inputs first."""
+    import threading
+
+    from hdrsff.stream import _stage_pool
+
+    got_first = threading.Event()
+
+    def source():
+        yield 0
+        assert got_first.wait(10), "the pool stage held result 0 back until more input came"
+        yield 1
+        yield 2
+
+    out = []
+    for v in _stage_pool(source(), lambda x: [x * 10], 2):
+        out.append(v)
+        got_first.set()
+    assert out == [0, 10, 20]
+
+
+def test_pool_stage_keeps_order_and_raises_errors():
+    import time as _time
+
+    from hdrsff.stream import _stage_pool
+
+    def slow_first(x):
+        _time.sleep(0.05 if x == 0 else 0.0)
+        return [x]
+
+    assert list(_stage_pool(iter(range(6)), slow_first, 2)) == list(range(6))
+
+    def boom(x):
+        if x == 3:
+            raise ValueError("bad slice 3")
+        return [x]
+
+    with pytest.raises(ValueError, match="bad slice 3"):
+        list(_stage_pool(iter(range(6)), boom, 2))
