@@ -205,9 +205,22 @@ class MeshArrays:
         return mesh
 
 
-def mesh_arrays(depth_um, *, pixel_size_um: float = 1.0, colour=None, mask=None, step: int = 1,
-                decimate: int | None = None, flip_y: bool = True) -> MeshArrays:
-    """The arrays of :func:`depth_to_mesh` (same parameters), without building a trimesh object."""
+@dataclass
+class _MeshGrid:
+    depth: np.ndarray  # (H, W) as given
+    H: int
+    W: int
+    px: float
+    stride: int
+    rows: np.ndarray  # the sampled rows and columns
+    cols: np.ndarray
+    ok: np.ndarray  # valid samples of the grid
+    cell: np.ndarray  # cells with four valid corners
+    used: np.ndarray  # samples some cell uses: the vertices
+
+
+def _mesh_grid(depth_um, pixel_size_um, mask, step, decimate) -> _MeshGrid:
+    """The checked inputs and the sampled grid shared by :func:`mesh_arrays` and :func:`write_surface_ply`."""
     depth = np.asarray(depth_um)
     if depth.ndim != 2 or depth.shape[0] < 2 or depth.shape[1] < 2:
         raise ValueError(f"depth_to_mesh expects an (H, W) depth map with H, W >= 2, got shape {depth.shape}")
@@ -218,17 +231,24 @@ def mesh_arrays(depth_um, *, pixel_size_um: float = 1.0, colour=None, mask=None,
         raise ValueError(f"pixel_size_um must be positive, got {pixel_size_um!r}")
     H, W = depth.shape
     stride = mesh_stride(depth, mask=mask, step=step, max_faces=decimate)
-
     rows, cols = _grid(H, stride), _grid(W, stride)
-    z = depth[np.ix_(rows, cols)].astype(np.float64)
-    ok = _valid(depth, mask)[np.ix_(rows, cols)]
+    ok = _valid(depth, mask)
+    ok = ok if stride == 1 else ok[np.ix_(rows, cols)]
     cell = _cells(ok)
-
     used = np.zeros_like(ok)
     used[:-1, :-1] |= cell
     used[1:, :-1] |= cell
     used[:-1, 1:] |= cell
     used[1:, 1:] |= cell
+    return _MeshGrid(depth, H, W, px, stride, rows, cols, ok, cell, used)
+
+
+def mesh_arrays(depth_um, *, pixel_size_um: float = 1.0, colour=None, mask=None, step: int = 1,
+                decimate: int | None = None, flip_y: bool = True) -> MeshArrays:
+    """The arrays of :func:`depth_to_mesh` (same parameters), without building a trimesh object."""
+    g = _mesh_grid(depth_um, pixel_size_um, mask, step, decimate)
+    H, W, px, stride, rows, cols, ok, cell, used = g.H, g.W, g.px, g.stride, g.rows, g.cols, g.ok, g.cell, g.used
+    z = g.depth[np.ix_(rows, cols)].astype(np.float64)
     index = np.full(ok.shape, -1, dtype=np.int64)
     n_vertices = int(np.count_nonzero(used))
     index[used] = np.arange(n_vertices, dtype=np.int64)  # row-major, the order of np.nonzero
@@ -295,27 +315,10 @@ def write_surface_ply(path, depth_um, *, pixel_size_um: float = 1.0, colour=None
     PLY records built directly: 32-bit indices, float32 coordinates and the colours gathered at
     the vertices only, no (N, 3) float64 / (M, 3) int64 intermediates (3x faster on a
     megapixel map, the largest output of ``hdrsff reconstruct``)."""
-    depth = np.asarray(depth_um)
-    if depth.ndim != 2 or depth.shape[0] < 2 or depth.shape[1] < 2:
-        raise ValueError(f"depth_to_mesh expects an (H, W) depth map with H, W >= 2, got shape {depth.shape}")
-    if depth.dtype.kind not in "fiu":
-        raise TypeError(f"depth_to_mesh expects real depths, not {depth.dtype}")
-    px = float(pixel_size_um)
-    if not (math.isfinite(px) and px > 0):
-        raise ValueError(f"pixel_size_um must be positive, got {pixel_size_um!r}")
-    H, W = depth.shape
-    stride = mesh_stride(depth, mask=mask, step=step, max_faces=decimate)
-    rows, cols = _grid(H, stride), _grid(W, stride)
-    sub = depth if stride == 1 else depth[np.ix_(rows, cols)]
-    ok = _valid(depth, mask)
-    ok = ok if stride == 1 else ok[np.ix_(rows, cols)]
-    cell = _cells(ok)
-    used = np.zeros_like(ok)
-    used[:-1, :-1] |= cell
-    used[1:, :-1] |= cell
-    used[:-1, 1:] |= cell
-    used[1:, 1:] |= cell
-    h, w = ok.shape
+    g = _mesh_grid(depth_um, pixel_size_um, mask, step, decimate)
+    H, W, px, rows, cols, cell, used = g.H, g.W, g.px, g.rows, g.cols, g.cell, g.used
+    sub = g.depth if g.stride == 1 else g.depth[np.ix_(rows, cols)]
+    h, w = used.shape
     vflat = np.flatnonzero(used)  # row-major, the vertex order of mesh_arrays
     n_v = vflat.size
     if n_v >= 2 ** 31:
