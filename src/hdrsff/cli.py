@@ -436,4 +436,4 @@ def _click_exception() -> type:
 
 
 if __name__ == "__main__":
-    main()
+    run()

@@ -229,8 +229,14 @@ def _specimen_stats(mask, depth) -> dict:
 
 
 class _Timer:
+    """Seconds per stage, summed over the stage's calls (from any thread: the stream's pool stages
+    time themselves on two)."""
+
     def __init__(self):
+        import threading
+
         self.t: dict[str, float] = {}
+        self._lock = threading.Lock()
 
     @contextmanager
     def __call__(self, name):
@@ -238,7 +244,9 @@ class _Timer:
         try:
             yield
         finally:
-            self.t[name] = self.t.get(name, 0.0) + time.perf_counter() - t0
+            dt = time.perf_counter() - t0
+            with self._lock:
+                self.t[name] = self.t.get(name, 0.0) + dt
 
 
 def _noop_progress(*_a, **_k):
