@@ -1688,14 +1688,13 @@ def aggregate_focus(point_volume, images, window: int = 9, *, sigma_range: float
 _STRIP_ROWS = 48  # rows per strip of aggregate_slice: the strip's arrays stay in the L2 cache
 
 
-def aggregate_slice(f: np.ndarray, g: np.ndarray, r: int, inv: float, threads: int = 1) -> np.ndarray:
+def aggregate_slice(f: np.ndarray, g: np.ndarray, r: int, inv: float) -> np.ndarray:
     """:func:`aggregate_focus` of one slice: ``f`` its point measure, ``g`` its image (both
     (H, W) float32), window ``2 r + 1``, ``inv = -1 / (2 sigma_range^2)``.
 
     OpenCV arithmetic (SIMD, no temporaries beyond one strip) over strips of
     :data:`_STRIP_ROWS` rows of the reflect-padded slice; the same sums as the definition, in the
-    same order per pixel.  ``threads > 1`` shares the strips between that many threads (for one
-    slice at a time, e.g. the stream; :func:`aggregate_focus` runs slices in parallel instead).
+    same order per pixel.
     """
     f = np.ascontiguousarray(f, np.float32)
     g = np.ascontiguousarray(g, np.float32)
@@ -1703,17 +1702,9 @@ def aggregate_slice(f: np.ndarray, g: np.ndarray, r: int, inv: float, threads: i
     fp = cv2.copyMakeBorder(f, r, r, r, r, cv2.BORDER_REFLECT)  # numpy's "symmetric"
     gp = cv2.copyMakeBorder(g, r, r, r, r, cv2.BORDER_REFLECT)
     out = np.empty_like(f)
-
-    def strip(y0):
+    for y0 in range(0, h, _STRIP_ROWS):
         y1 = min(h, y0 + _STRIP_ROWS)
         out[y0:y1] = _aggregate_strip(fp[y0:y1 + 2 * r], gp[y0:y1 + 2 * r], r, float(inv))
-
-    starts = range(0, h, _STRIP_ROWS)
-    if threads > 1 and len(starts) > 1:
-        parallel(strip, starts, int(threads))
-    else:
-        for y0 in starts:
-            strip(y0)
     return out
 
 
