@@ -404,17 +404,33 @@ def _adaptive_fit(volume, index, pos, dzm, half, log: bool, tp):
     three = tp if log else _three_point(volume, index, pos, 1, False)
     mu, var, amp, ok = (np.array(a, copy=True) for a in three)
     hh = np.asarray(half)
+    h, w = hh.shape
+    # image row blocks of about _FIT_COLUMNS pixels, two at a time: each block's columns are gathered
+    # and fitted on their own, which bounds the temporaries (a whole-frame gather of the selected
+    # curves was the 2 MP run's peak memory)
+    rows = max(1, _FIT_COLUMNS // max(w, 1))
     for lo, hi in ((2, 3), (4, None)):
         sel = (hh >= lo) if hi is None else ((hh >= lo) & (hh <= hi))
-        n = int(np.count_nonzero(sel))
-        if n == 0:
+        if not sel.any():
             continue
-        cols = volume[:, sel][:, :, None]  # (P, N, 1)
-        ix, hx = index[sel][:, None], hh[sel][:, None]
-        got = _by_rows(lambda sl: _weighted_ls(cols[:, sl], ix[sl], pos, dzm, hx[sl], log), n)
-        for out, g in zip((mu, var, amp, ok), got):
-            out[sel] = g[:, 0]
+
+        def block(r0, sel=sel):
+            rs = slice(r0, min(h, r0 + rows))
+            m = sel[rs]
+            if not m.any():
+                return
+            got = _weighted_ls(volume[:, rs][:, m][:, :, None], index[rs][m][:, None], pos, dzm,
+                               hh[rs][m][:, None], log)
+            for out, g in zip((mu, var, amp, ok), got):
+                out[rs][m] = g[:, 0]
+
+        parallel(block, range(0, h, rows))
     return mu, var, amp, ok
+
+
+_FIT_COLUMNS = 1 << 17
+"""Pixels per block of :func:`_adaptive_fit` (~130 000: the block's (P, N) curves and the fit's
+temporaries, a few tens of MB, stay well below the volume's size)."""
 
 
 def _fit(volume: np.ndarray, index, method: str, z, support, step, *, half=None, stash: dict | None = None):
