@@ -53,11 +53,11 @@ from __future__ import annotations
 
 import base64
 import contextvars
+import functools
 import datetime as _dt
 import html
 import json
 import math
-import re
 from pathlib import Path
 
 import numpy as np
@@ -95,11 +95,14 @@ _LUMA = np.array([0.2989, 0.5870, 0.1140], np.float32)  # same weights as hdrsff
 # --------------------------------------------------------------------------------------------
 # small pure helpers
 # --------------------------------------------------------------------------------------------
+@functools.lru_cache(maxsize=16)
 def _lut(cmap: str) -> np.ndarray:
-    """(256, 3) uint8 RGB look-up table of a matplotlib colour map."""
+    """(256, 3) uint8 RGB look-up table of a matplotlib colour map (read-only, cached)."""
     import matplotlib
 
-    return np.asarray(matplotlib.colormaps[cmap](np.arange(256), bytes=True)[:, :3], np.uint8)
+    lut = np.asarray(matplotlib.colormaps[cmap](np.arange(256), bytes=True)[:, :3], np.uint8)
+    lut.flags.writeable = False
+    return lut
 
 
 def colorize(values, vmin: float, vmax: float, cmap: str = DEPTH_CMAP, bad=_BAD_RGB) -> np.ndarray:
@@ -127,7 +130,12 @@ def colorize(values, vmin: float, vmax: float, cmap: str = DEPTH_CMAP, bad=_BAD_
     t = (v - np.float32(vmin)) * np.float32(1.0 / (vmax - vmin))
     finite = np.isfinite(t)
     idx = np.clip(np.floor(np.where(finite, t, 0.0) * 256.0), 0, 255).astype(np.uint8)
-    out = _lut(cmap)[idx]
+    if idx.ndim == 2:  # the gather lut[idx] as one cv2.LUT over the three channels
+        import cv2
+
+        out = cv2.LUT(cv2.merge([idx, idx, idx]), np.ascontiguousarray(_lut(cmap).reshape(256, 1, 3)))
+    else:
+        out = _lut(cmap)[idx]
     out[~finite] = np.asarray(bad, np.uint8)
     return out
 
@@ -253,7 +261,6 @@ def _encode_png(a: np.ndarray) -> str:
 
 
 _PENDING: "contextvars.ContextVar[list | None]" = contextvars.ContextVar("hdrsff_report_png", default=None)
-_TOKEN = re.compile("\x00png(\\d+)\x00")
 
 
 def _png_uri(img: np.ndarray) -> str:
@@ -289,12 +296,18 @@ def _encoded(render, *args) -> str:
         finally:
             _PENDING.reset(reset)
         uri = [fut.result() for _, fut in jobs]
-    # one pass over the page; a placeholder's number indexes the pictures
-    def picture(m):
-        i = int(m.group(1))
-        return uri[i] if i < len(uri) else m.group(0)
-
-    return _TOKEN.sub(picture, page) if uri else page
+    if not uri:
+        return page
+    # one split of the page at the placeholders ("\x00png<i>\x00": <i> indexes the pictures)
+    parts = page.split("\x00png")
+    out = [parts[0]]
+    for part in parts[1:]:
+        num, sep, rest = part.partition("\x00")
+        if sep and num.isdigit() and int(num) < len(uri):
+            out += [uri[int(num)], rest]
+        else:  # not a placeholder
+            out += ["\x00png", part]
+    return "".join(out)
 
 
 def _fmt(x, digits: int = 4) -> str:
@@ -756,10 +769,16 @@ def write_page(path, page: str) -> Path:
     return path
 
 
-def _render(depth, aif, rel, msk, z_um, params, timings, summary, response, bracket, exposures_s,
-            title, px, max_surface_points, z_exaggeration, max_side, ctx) -> str:
+@functools.lru_cache(maxsize=1)
+def _plotly_js() -> str:
+    """plotly.js (3.5 MB), safe to inline in a ``<script>`` element; read once per process."""
     import plotly.offline
 
+    return plotly.offline.get_plotlyjs().replace("</script", "<\\/script")
+
+
+def _render(depth, aif, rel, msk, z_um, params, timings, summary, response, bracket, exposures_s,
+            title, px, max_surface_points, z_exaggeration, max_side, ctx) -> str:
     from . import __version__
 
     H, W = depth.shape
@@ -825,7 +844,7 @@ def _render(depth, aif, rel, msk, z_um, params, timings, summary, response, brac
         '<meta name="viewport" content="width=device-width, initial-scale=1">',
         f"<title>{html.escape(title)}</title>",
         f"<style>{_CSS}</style>",
-        "<script>" + plotly.offline.get_plotlyjs().replace("</script", "<\\/script") + "</script>",
+        "<script>" + _plotly_js() + "</script>",
         "</head><body><main>",
         f"<h1>{html.escape(title)}</h1>",
         f'<p class="sub">hdrsff report &middot; generated {_dt.datetime.now().isoformat(timespec="seconds")} '
