@@ -203,13 +203,15 @@ class Reconstruction:
     hdr: HdrStage | None = None  # when aligned: display registered, radiance/saturated on each slice's own grid
     alignment: object | None = None  # hdrsff.align.Alignment when the slices were aligned
 
-    def summary(self) -> dict:
+    def summary(self, timings: dict | None = None) -> dict:
+        """The content of summary.json; ``timings``: the seconds per stage to report (default
+        :attr:`timings`)."""
         d = self.depth
         return {
             "hdrsff_version": __version__,
             "input": self.stack.summary(),
             "parameters": self.params,
-            "timings_s": {k: round(v, 4) for k, v in self.timings.items()},
+            "timings_s": _rounded(self.timings if timings is None else timings),
             "result": {
                 "depth_um": {"min": float(d.min()), "max": float(d.max()), "mean": float(d.mean())},
                 "reliable_fraction": float(self.result.reliable.mean()),
@@ -220,6 +222,10 @@ class Reconstruction:
             },
             "alignment": None if self.alignment is None else self.alignment.to_json(),
         }
+
+
+def _rounded(timings: dict) -> dict:
+    return {k: round(v, 4) for k, v in dict(timings).items()}
 
 
 def _specimen_stats(mask, depth) -> dict:
@@ -706,23 +712,25 @@ def write_outputs(rec: Reconstruction, out_dir, *, save_radiance: bool = False,
 
             return {"x3p": write_x3p(out / "surface.x3p", rec.depth, pixel_size_um=pixel_size_um, mask=rec.mask)}
 
-        early = (dict(rec.timings), rec.summary()) if report else None  # before the jobs time themselves in
+        early = dict(rec.timings)  # before the jobs time themselves in
 
         def report_page():
             # rendered while the files are written (its timings and summary sections are put in
-            # once those are known, hdrsff.report.finish_report)
+            # once those are known, hdrsff.report.finish_report); the summary's statistics are
+            # computed here, once
             from .report import report_template
 
             t1 = time.perf_counter()
+            summary = rec.summary(early)
             hdr = rec.hdr
             page = report_template(
                 depth_um=rec.depth, all_in_focus=rec.all_in_focus, reliability=rec.reliability, mask=rec.mask,
-                z_um=rec.stack.z, params=rec.params, timings=early[0], summary=early[1],
+                z_um=rec.stack.z, params=rec.params, timings=early, summary=summary,
                 pixel_size_um=pixel_size_um, response=None if hdr is None else hdr.response,
                 bracket=None if hdr is None else hdr.thumbnail,
                 exposures_s=None if hdr is None else hdr.exposures_s[rec.stack.reference_index],
             )
-            return page, time.perf_counter() - t1
+            return page, summary, time.perf_counter() - t1
 
         # the files are independent, and their encoders (zlib, PNG, NumPy) release the GIL: write them at
         # once -- the report page on one thread, the maps (depth.tiff first: what a user waits for) and
@@ -742,7 +750,11 @@ def write_outputs(rec: Reconstruction, out_dir, *, save_radiance: bool = False,
                 if isinstance(got, dict):
                     paths.update(got)
             rec.timings["write"] = time.perf_counter() - t0
-            summary = rec.summary()
+            if page_job is not None:
+                page, summary, secs = page_job.result()  # its statistics; the timings as they are now
+                summary["timings_s"] = _rounded(rec.timings)
+            else:
+                summary = rec.summary()
             summary["outputs"] = {k: p.name for k, p in paths.items()}
             if rec.hdr is not None and rec.hdr.response is not None:
                 summary["response_log_exposure"] = rec.hdr.response.log_exposure.tolist()
@@ -750,7 +762,6 @@ def write_outputs(rec: Reconstruction, out_dir, *, save_radiance: bool = False,
             if page_job is not None:
                 from .report import finish_report, write_page
 
-                page, secs = page_job.result()
                 t1 = time.perf_counter()
                 paths["report"] = write_page(out / "report.html", finish_report(page, rec.timings, summary))
                 rec.timings["report"] = secs + time.perf_counter() - t1

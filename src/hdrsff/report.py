@@ -753,7 +753,10 @@ def finish_report(template: str, timings=None, summary=None) -> str:
     summary = dict(summary) if summary else {}
     if timings is None and isinstance(summary.get("timings_s"), dict):
         timings = summary["timings_s"]
-    return template.replace(_LATE, _late_sections(dict(timings or {}), summary), 1)
+    head, sep, tail = template.rpartition(_LATE)  # near the end of the page: found from there
+    if not sep:
+        raise ValueError("not a report template: it has no place for the timings and summary")
+    return head + _late_sections(dict(timings or {}), summary) + tail
 
 
 def write_page(path, page: str) -> Path:
