@@ -261,28 +261,46 @@ def quantiles(values, qs, *, sample: int = 64) -> np.ndarray:
     v = np.ravel(np.asarray(values))
     q = np.asarray(qs, dtype=np.float64)
     n = v.size
-    if n < 64 * sample or q.ndim != 1 or math.isnan(float(v.sum(dtype=np.float64))):
+    if n < 64 * sample or q.ndim != 1:
         return np.quantile(v, q).astype(np.float64)
     # a random sample (fixed seed): a strided one aliases with the image rows
     sub = np.sort(v[np.random.default_rng(12345).integers(0, n, n // sample)])
     m = sub.size
-    out = np.empty(q.size, np.float64)
-    for i, qi in enumerate(q):
+    ks, brackets = [], []
+    for qi in q:
         h = (n - 1) * float(qi)
         k = int(math.floor(h))
-        k1 = min(k + 1, n - 1)
         pos = float(qi) * (m - 1)
         margin = 6.0 * math.sqrt(max(m * float(qi) * (1.0 - float(qi)), 1.0)) + 2.0
-        a = sub[max(int(pos - margin), 0)]
-        b = sub[min(int(math.ceil(pos + margin)), m - 1)]
-        below = int(np.count_nonzero(v < a))
-        inside = v[(v >= a) & (v <= b)]
-        if not (below <= k and k1 < below + inside.size):
+        ks.append((h, k, min(k + 1, n - 1)))
+        brackets.append((sub[max(int(pos - margin), 0)], sub[min(int(math.ceil(pos + margin)), m - 1)]))
+    # one pass over the values in blocks that stay in the cache: the NaN test (a NaN sum: a NaN, or
+    # both infinities), and per quantile the count below its bracket and the values inside it
+    total = 0.0
+    below = [0] * q.size
+    inside: list[list[np.ndarray]] = [[] for _ in range(q.size)]
+    step = _QUANTILE_BLOCK
+    for s0 in range(0, n, step):
+        blk = v[s0:s0 + step]
+        total += float(blk.sum(dtype=np.float64))
+        for i, (a, b) in enumerate(brackets):
+            below[i] += int(np.count_nonzero(blk < a))
+            inside[i].append(blk[(blk >= a) & (blk <= b)])
+    if math.isnan(total):
+        return np.quantile(v, q).astype(np.float64)
+    out = np.empty(q.size, np.float64)
+    for i, (h, k, k1) in enumerate(ks):
+        ins = np.concatenate(inside[i])
+        if not (below[i] <= k and k1 < below[i] + ins.size):
             return np.quantile(v, q).astype(np.float64)
-        part = np.partition(inside, [k - below, k1 - below])
-        pair = np.array([part[k - below], part[k1 - below]], dtype=v.dtype)
+        part = np.partition(ins, [k - below[i], k1 - below[i]])
+        pair = np.array([part[k - below[i]], part[k1 - below[i]]], dtype=v.dtype)
         out[i] = np.quantile(pair, np.array([h - k]))[0]  # numpy's own interpolation between the two
     return out
+
+
+_QUANTILE_BLOCK = 1 << 18
+""":func:`quantiles` reads the values in blocks of this many (1 MB of float32: they stay in the cache)."""
 
 
 def stack_quantiles(stack: np.ndarray, qs, mask: np.ndarray | None = None) -> np.ndarray:
