@@ -110,6 +110,8 @@ def bench(width, height, slices, repeat, tmp: Path, label: str):
     print(f"OpenCV-only peer   : {mp:6.2f} s  {frames / mp:6.1f} frames/s  peak {max(m_p):6.0f} MB  "
           f"RMSE {rm(d_p):.3f} z-steps")
     print(f"ratio hdrsff/peer  : {mo / mp:6.2f}  (--stream {ms / mp:.2f}; median of {repeat} alternated runs)")
+    print("  each run         :", ", ".join(f"{o:.2f}/{p:.2f} s" for o, p in zip(t_o, t_p)),
+          "(defaults/peer; this machine's speed drifts: compare runs side by side)")
     s = json.loads((tmp / f"{label}-ours" / "summary.json").read_text())
     print("hdrsff stages (s)  :", ", ".join(f"{k} {v:.2f}" for k, v in s["timings_s"].items()))
     s2 = json.loads((tmp / f"{label}-stream" / "summary.json").read_text())
