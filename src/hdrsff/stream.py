@@ -579,34 +579,16 @@ class _Failed:
 
 def _stage_pool(items, fn, workers: int = 2):
     """Like :func:`_stage` with ``fn`` on ``workers`` threads at once; outputs stay in input order,
-    each passed on as soon as it and the ones before it are done (a feeder thread submits the
+    each passed on as soon as it and the ones before it are done (a :func:`_stage` submits the
     inputs as they arrive, at most ``workers`` ahead of the output)."""
-    import queue
-    import threading
     from concurrent.futures import ThreadPoolExecutor
 
     ex = ThreadPoolExecutor(workers, thread_name_prefix="hdrsff-stage")
-    futures: queue.Queue = queue.Queue(maxsize=workers)
-    end = object()
-
-    def feed():
-        try:
-            for it in items:
-                futures.put(ex.submit(fn, it))
-            futures.put(end)
-        except BaseException as e:  # noqa: BLE001 - re-raised in the consumer
-            futures.put(_Failed(e))
-
-    threading.Thread(target=feed, name="hdrsff-feed", daemon=True).start()
+    futures = _stage(items, lambda it: [ex.submit(fn, it)], maxsize=workers)
 
     def run():
         try:
-            while True:
-                fut = futures.get()
-                if fut is end:
-                    return
-                if isinstance(fut, _Failed):
-                    raise fut.error
+            for fut in futures:
                 yield from fut.result()
         finally:
             ex.shutdown(wait=False, cancel_futures=True)
