@@ -207,6 +207,37 @@ def test_select_samples_prefers_smooth_pixels_and_respects_mask():
     assert np.all(col[k == 1] >= 30 + 2)  # masked pixels (and windows touching them) are never used
 
 
+def test_select_samples_sub_grid(monkeypatch):
+    """With more pixels than MAX_CANDIDATES, the candidates are the usable pixels of a regular
+    sub-grid (offset stride // 2), masks eroded by the window still apply."""
+    from hdrsff import response as R
+
+    times = bracket_times(5, 2.0)
+    sl = make_scene(n_slices=2, seed=3)
+    rng = np.random.default_rng(1)
+    stacks = [GREY.bracket(s, times, rng) for s in sl]
+    mask1 = np.ones(sl[1].shape, bool)
+    mask1[:, :40] = False
+    monkeypatch.setattr(R, "MAX_CANDIDATES", 2 * sl[0].size // 16)  # stride 4
+    z, _, (k, row, col) = select_samples(stacks, times, 200, mask=[None, mask1], return_positions=True)
+    assert z.shape[0] == 200
+    assert np.array_equal(z, np.stack([stacks[a][:, r, c] for a, r, c in zip(k, row, col)]))
+    assert np.all(row % 4 == 2) and np.all(col % 4 == 2)
+    assert np.all(((z > 0) & (z < 255)).sum(1) >= 2)
+    assert np.all(col[k == 1] >= 40 + 2)
+
+
+def test_sort_helpers_match_numpy():
+    from hdrsff.response import _group_starts, _lexsort2
+
+    rng = np.random.default_rng(0)
+    major = rng.integers(0, 50, 5000)
+    for minor in (rng.random(5000), rng.integers(0, 20, 5000).astype(np.float32)):  # distinct; many ties
+        assert np.array_equal(_lexsort2(minor, major), np.lexsort((minor, major)))
+    g = np.sort(major)
+    assert np.array_equal(_group_starts(g, 50), np.searchsorted(g, g, side="left"))
+
+
 def test_hat_weights_and_monotone():
     w = hat_weights()
     assert w[0] == 0 and w[255] == 0 and w[127] == w[128] == 127 and w[1] == 1

@@ -395,13 +395,27 @@ MAX_CANDIDATES = 300_000
 
 
 def _lexsort2(minor, major) -> np.ndarray:
-    """``np.lexsort((minor, major))`` (sort by ``major``, ties by ``minor``, stable) as two stable
-    argsorts, the second on small integers (radix sort): ~1.5x faster for 10^5-10^6 keys."""
-    p = np.argsort(minor, kind="stable")
+    """``np.lexsort((minor, major))`` (sort by ``major``, ties by ``minor``, stable) as two argsorts,
+    the second, stable, on small integers (radix sort): ~1.5x faster for 10^5-10^6 keys.  The first
+    is NumPy's default (SIMD) sort, ~6x faster than its stable sort on floats and the same
+    permutation when ``minor`` has no two equal values; where it has, the stable sort is used."""
+    minor = np.asarray(minor)
+    p = np.argsort(minor)
+    s = minor[p]
+    if s.size > 1 and (s[1:] == s[:-1]).any():  # ties: their order must be the index order
+        p = np.argsort(minor, kind="stable")
     mj = np.asarray(major)[p]
     if mj.size and mj.min() >= 0 and mj.max() < 32768:
         mj = mj.astype(np.int16)
     return p[np.argsort(mj, kind="stable")]
+
+
+def _group_starts(sorted_groups, n_groups: int) -> np.ndarray:
+    """``np.searchsorted(g, g, side="left")`` for sorted non-negative integers ``g < n_groups``: the
+    position of each element's first equal, from the group counts (~5x faster)."""
+    first = np.zeros(n_groups + 1, np.intp)
+    np.cumsum(np.bincount(sorted_groups, minlength=n_groups), out=first[1:])
+    return first[sorted_groups]
 
 
 def _rank_within_groups(var, group) -> np.ndarray:
@@ -484,18 +498,19 @@ def select_samples(images_by_slice, exposures_s, n_samples: int = 1000, seed: in
         ssum = _bracket_sum(a).astype(np.float32) / np.float32(q * c * 255.0)
         m = cv2.blur(ssum, (window, window), borderType=cv2.BORDER_REFLECT)
         m2 = cv2.blur(ssum * ssum, (window, window), borderType=cv2.BORDER_REFLECT)
-        lv = np.maximum(m2 - m * m, 0)
-        ok = _usable(a)
+        # the candidates: the sub-grid's usable pixels (only they are tested), in raster order
+        grid = (slice(stride // 2, None, stride),) * 2 if stride > 1 else (slice(None),) * 2
+        ok = _usable(a[(slice(None),) + grid])
         if masks[k] is not None:
             # a window that touches a masked pixel is not trusted either
-            ok &= cv2.erode(masks[k].astype(np.uint8), np.ones((window, window), np.uint8)) > 0
-        if stride > 1:
-            sub = np.zeros_like(ok)
-            sub[stride // 2::stride, stride // 2::stride] = True
-            ok &= sub
+            ok &= (cv2.erode(masks[k].astype(np.uint8), np.ones((window, window), np.uint8)) > 0)[grid]
         idx = np.flatnonzero(ok)
+        if stride > 1:  # sub-grid -> full-resolution flat index
+            gw = ok.shape[1]
+            idx = (stride // 2 + (idx // gw) * stride) * a.shape[2] + stride // 2 + (idx % gw) * stride
+        mi = m.ravel()[idx]
         keys.append(ssum.ravel()[idx])
-        var.append(lv.ravel()[idx])
+        var.append(np.maximum(m2.ravel()[idx] - mi * mi, 0))  # the local variance, at the candidates
         slice_id.append(np.full(idx.size, k, np.int32))
         flat_id.append(idx)
     keys, var = np.concatenate(keys), np.concatenate(var)
@@ -515,7 +530,7 @@ def select_samples(images_by_slice, exposures_s, n_samples: int = 1000, seed: in
     # rank by local variance inside each (stratum, slice) group
     order = _rank_within_groups(var, group)
     g_sorted = group[order]
-    starts = np.searchsorted(g_sorted, g_sorted, side="left")
+    starts = _group_starts(g_sorted, n_bins * n_sl)
     rank = np.empty_like(order)
     rank[order] = np.arange(order.size) - starts
     size = np.bincount(group, minlength=n_bins * n_sl)[group]
@@ -524,7 +539,7 @@ def select_samples(images_by_slice, exposures_s, n_samples: int = 1000, seed: in
     cand = np.flatnonzero(smooth)
     order2 = cand[_lexsort2(rng.random(cand.size), group[cand])]
     g2 = group[order2]
-    rank2 = np.arange(order2.size) - np.searchsorted(g2, g2, side="left")
+    rank2 = np.arange(order2.size) - _group_starts(g2, n_bins * n_sl)
     chosen = order2[rank2 < quota]
     if chosen.size > n_samples:  # trim evenly at random
         chosen = rng.choice(chosen, n_samples, replace=False)
