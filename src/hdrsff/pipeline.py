@@ -518,6 +518,22 @@ def reconstruct(
 
     z = stack.z.astype(np.float64)
     ref = grey[stack.reference_index]  # the reference slice's map is the identity: native = output grid
+    seg_job = None
+    if segment and not grabcut:
+        # the segmentation's cues (texture, support) read the focus volume only: it runs on a thread of
+        # its own while the depth is estimated, whose per-pixel fits leave a core part idle
+        from concurrent.futures import ThreadPoolExecutor
+
+        from .segment import segment_specimen
+
+        def segment_job():
+            t0 = time.perf_counter()
+            got = segment_specimen(volume, window=window, support="border", return_info=True)
+            return got, time.perf_counter() - t0
+
+        seg_pool = ThreadPoolExecutor(1, thread_name_prefix="hdrsff-segment")
+        seg_job = seg_pool.submit(segment_job)
+        seg_pool.shutdown(wait=False)
     with timer("depth"):
         kw = dict(interpolation=interpolation, window=window, median=median, guide=ref)
         if threshold_db is not None:
@@ -552,7 +568,10 @@ def reconstruct(
         aif = np.clip(all_in_focus(images, volume, result), 0, 1) if images is not grey else \
             all_in_focus(images, volume, result)
     seg_info = None
-    if segment:
+    if seg_job is not None:
+        (mask, seg_info), secs = seg_job.result()
+        timer.t["segment"] = secs  # its own time, on its thread
+    elif segment:
         from .segment import segment_specimen
 
         with timer("segment"):
