@@ -302,6 +302,12 @@ def _grey(image) -> np.ndarray:
     return img.astype(np.float32)
 
 
+def _grey_view(image) -> np.ndarray:
+    """:func:`_grey` without its copy of an image that is already 2-D float32 (for reading only)."""
+    img = np.asarray(image)
+    return img if img.ndim == 2 and img.dtype == np.float32 else _grey(img)
+
+
 def _resize(img: np.ndarray, f: float) -> np.ndarray:
     if f == 1.0:
         return np.ascontiguousarray(img, np.float32)
@@ -946,13 +952,13 @@ def _workers(workers) -> int:
     return default() if workers is None else max(1, int(workers))
 
 
-def _linear_stack(images, linear, domain, f):
-    """Linear-light grey slices at the working size (and the domain used)."""
+def _linear_stack(images, linear, domain, f, workers=1):
+    """Linear-light grey slices at the working size (and the domain used), on ``workers`` threads."""
     src = images if linear is None else linear
     dom = "linear" if linear is not None and domain == "auto" else domain
     if dom == "auto":
         dom = _domain_of([_grey(x) for x in src])
-    return [_resize(_to_linear(_grey(x), dom), f) for x in src], dom
+    return _pmap(lambda x: _resize(_to_linear(_grey_view(x), dom), f), src, workers), dom
 
 
 def _slice_options(max_blur: float):
@@ -1052,25 +1058,25 @@ def estimate_alignment(
         raise ValueError(f"reference {ref} outside 0..{p - 1}")
     if linear is not None and len(linear) != p:
         raise ValueError(f"linear has {len(linear)} slices, images {p}")
-    grey0 = _grey(images[0])
-    h, w = grey0.shape
+    h, w = _grey_view(images[0]).shape
     nonneg = True
     for k in range(p):
-        g = grey0 if k == 0 else _grey(images[k])
+        g = _grey_view(images[k])
         if g.shape != (h, w):
             raise ValueError(f"slice {k} has shape {g.shape}, expected {(h, w)}")
-        if not np.all(np.isfinite(g)):
+        lo, hi = float(g.min()), float(g.max())  # NaN propagates through both; +-inf shows in one
+        if not (np.isfinite(lo) and np.isfinite(hi)):
             raise ValueError(f"slice {k} has non-finite values")
-        nonneg = nonneg and float(g.min()) >= 0.0
-        if linear is not None:
-            lg = _grey(linear[k])
+        nonneg = nonneg and lo >= 0.0
+        if linear is not None and linear is not images:
+            lg = _grey_view(linear[k])
             if lg.shape != (h, w):
                 raise ValueError(f"linear slice {k} has shape {lg.shape}, expected {(h, w)}")
-            if not np.all(np.isfinite(lg)):
+            if not (np.isfinite(float(lg.min())) and np.isfinite(float(lg.max()))):
                 raise ValueError(f"linear slice {k} has non-finite values")
     nw = _workers(workers)
     f = min(1.0, float(max_size) / max(h, w))
-    lins, dom = _linear_stack(images, linear, domain, f)
+    lins, dom = _linear_stack(images, linear, domain, f, nw)
     norm = float(np.mean(lins[ref]))
     norm = norm if norm > 0 else 1.0
     opts = _slice_options(max_blur if equalise else 0.0)
