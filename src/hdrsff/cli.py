@@ -124,12 +124,13 @@ def reconstruct(
 
 
 def _preload(*, report: bool, mesh: bool) -> None:
-    """Import the output libraries (plotly, matplotlib for the report; trimesh for STL/OBJ) in a
-    background thread while the stack is processed: their imports take ~0.3-0.6 s each and the
-    compute stages spend most of their time in NumPy / OpenCV code that releases the GIL."""
+    """Import the output libraries (matplotlib, whose colour maps and tick locator the report uses;
+    trimesh for STL/OBJ) in a background thread while the stack is processed: their imports take
+    ~0.2-0.6 s each and the compute stages spend most of their time in NumPy / OpenCV code that
+    releases the GIL.  (plotly.js is read from the plotly package's files: no import.)"""
     import threading
 
-    mods = (["plotly.offline", "matplotlib"] if report else []) + (["trimesh"] if mesh else [])
+    mods = (["matplotlib"] if report else []) + (["trimesh"] if mesh else [])
     if not mods:
         return
 

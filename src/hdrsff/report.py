@@ -58,6 +58,7 @@ import datetime as _dt
 import html
 import json
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -549,15 +550,21 @@ def _typed(a) -> dict:
 _TEMPLATE: dict = {}
 
 
+def _plotly_dir() -> str:
+    """The installed ``plotly`` package's folder, found without importing plotly (~40 ms)."""
+    import importlib.util
+
+    spec = importlib.util.find_spec("plotly")
+    if spec is None or not spec.submodule_search_locations:
+        raise ModuleNotFoundError("the report needs the plotly package (pip install plotly)")
+    return list(spec.submodule_search_locations)[0]
+
+
 def _template() -> dict:
     """plotly's "plotly_white" template as a plain dict (read from plotly's package data; the
     figures below are plain dicts handed to plotly.js, so plotly.py's template names do not apply)."""
     if not _TEMPLATE:
-        import os
-
-        import plotly
-
-        path = os.path.join(os.path.dirname(plotly.__file__), "package_data", "templates", "plotly_white.json")
+        path = os.path.join(_plotly_dir(), "package_data", "templates", "plotly_white.json")
         try:
             with open(path, encoding="utf-8") as f:
                 _TEMPLATE.update(json.load(f))
@@ -774,10 +781,18 @@ def write_page(path, page: str) -> Path:
 
 @functools.lru_cache(maxsize=1)
 def _plotly_js() -> str:
-    """plotly.js (3.5 MB), safe to inline in a ``<script>`` element; read once per process."""
-    import plotly.offline
+    """plotly.js (3.5 MB), safe to inline in a ``<script>`` element; read once per process.
 
-    return plotly.offline.get_plotlyjs().replace("</script", "<\\/script")
+    The file ``plotly.offline.get_plotlyjs()`` returns, read directly (importing plotly.offline
+    costs ~50 ms); through plotly.offline if the package is laid out otherwise."""
+    try:
+        with open(os.path.join(_plotly_dir(), "package_data", "plotly.min.js"), encoding="utf-8") as f:
+            js = f.read()
+    except OSError:
+        import plotly.offline
+
+        js = plotly.offline.get_plotlyjs()
+    return js.replace("</script", "<\\/script")
 
 
 def _render(depth, aif, rel, msk, z_um, params, timings, summary, response, bracket, exposures_s,
