@@ -580,3 +580,33 @@ def test_peak_floor_is_in_units_of_image_contrast():
     curve2 = np.where(np.arange(w)[None, None, :] < 20, curve, curve * np.float32(0.1))
     for k in (1, 2, 4):
         assert estimate_depth(curve2 ** np.float32(k), None, degree=k, **kw).reliable[:, 20:].mean() == 0.0
+
+
+
+def test_take_on_row_blocks_and_threaded_row_evaluation_are_exact(monkeypatch):
+    """The per-pixel helpers evaluated on row blocks (views of the volume) in threads give the
+    values of one whole-frame pass: the gather on a row view, the fits, the fill's upsampling."""
+    from hdrsff import _threads
+
+    rng = np.random.default_rng(3)
+    vol = rng.random((9, 300, 260), dtype=np.float32) + np.float32(0.01)
+    idx = rng.integers(0, 9, (300, 260)).astype(np.int32)
+    reliable = rng.random((300, 260)) > 0.6
+    guide = rng.random((300, 260)).astype(np.float32)
+    rows = slice(37, 211)
+    ref = np.take_along_axis(vol, idx[None].astype(np.intp), axis=0)[0]
+    assert np.array_equal(D._take(vol, idx), ref)
+    assert np.array_equal(D._take(vol[:, rows], idx[rows]), ref[rows])
+    z = np.arange(9, dtype=np.float64) * 2.5
+
+    def run():
+        fit = D._fit(vol, idx, "gauss", None, "auto", 1)
+        return fit, D.fill_unreliable(D.index_to_z(fit[0], z), reliable, guide)
+
+    threaded, depth = run()
+    monkeypatch.setattr(D, "parallel", lambda fn, items, n=None: [fn(i) for i in items])
+    monkeypatch.setattr(_threads, "workers", lambda: 1)  # _by_rows: one block
+    serial, depth1 = run()
+    for a, b in zip(threaded, serial):
+        assert np.array_equal(a, b)
+    assert np.array_equal(depth, depth1)

@@ -179,11 +179,17 @@ def argmax_z(volume) -> tuple[np.ndarray, np.ndarray]:
 
 def _take(volume: np.ndarray, idx: np.ndarray) -> np.ndarray:
     """``volume[idx[y, x], y, x]`` for an (H, W) integer index map."""
-    if volume.flags.c_contiguous and volume.ndim == 3 and idx.shape == volume.shape[1:]:
-        n = idx.size  # one gather at the flat positions idx * H W + (y W + x)
-        lin = idx.reshape(-1).astype(np.intp) * n
+    it = volume.itemsize
+    if volume.ndim == 3 and idx.shape == volume.shape[1:] and volume.strides[2] == it and \
+            volume.strides[1] == volume.shape[2] * it and volume.strides[0] % it == 0 and volume.strides[0] > 0:
+        # rows contiguous (the whole volume, or a block of its rows): one gather at the flat
+        # positions idx * s0 + (y W + x) of the memory the view starts at
+        n = idx.size
+        s0 = volume.strides[0] // it
+        flat = np.lib.stride_tricks.as_strided(volume, shape=((volume.shape[0] - 1) * s0 + n,), strides=(it,))
+        lin = idx.reshape(-1).astype(np.intp) * s0
         lin += np.arange(n, dtype=np.intp)
-        return np.take(volume.reshape(-1), lin).reshape(idx.shape)
+        return np.take(flat, lin).reshape(idx.shape)
     return np.take_along_axis(volume, idx[None].astype(np.intp, copy=False), axis=0)[0]
 
 
@@ -453,7 +459,9 @@ def _fit(volume: np.ndarray, index, method: str, z, support, step, *, half=None,
         raise ValueError(f"step must be >= 1, got {step}")
     pos, dzm = _positions(p, z)
     fit_log = method != "parabola"
-    tp = _three_point(volume, index, pos, 1, True) if (support == "auto" or fit_log) else None  # shared below
+    # shared below; per pixel, so evaluated on row blocks in threads (the same values)
+    tp = _by_rows(lambda rs: _three_point(volume[:, rs], index[rs], pos, 1, True), h) \
+        if (support == "auto" or fit_log) else None
     if support == "auto":
         if half is None:
             width = _three_point_width(tp, dzm)
@@ -484,7 +492,8 @@ def _fit(volume: np.ndarray, index, method: str, z, support, step, *, half=None,
             mu[use2], var[use2], amp[use2] = mu2[ok2], var2[ok2], amp2[ok2]
             ok |= use2
     if fit_log:
-        mu, var, amp, ok = _end_fit(volume, index, pos, dzm, f0, mu, var, amp, ok, tp)
+        mu, var, amp, ok = _by_rows(lambda rs: _end_fit(volume[:, rs], index[rs], pos, dzm, f0[rs], mu[rs], var[rs],
+                                                        amp[rs], ok[rs], tuple(a[rs] for a in tp)), h)
     if z is None:
         sub = mu
         centre = mu
@@ -718,35 +727,40 @@ def _jb_upsample(coarse: np.ndarray, g_fine, g_coarse, shape, floor: np.float32)
     if g_coarse is not None:
         gcp = np.pad(g_coarse, ((1, 1), (1, 1)) + ((0, 0),) * (g_coarse.ndim - 2), mode="edge")
     out = np.empty((h, w), np.float32)
-    for py in (0, 1):
-        ny = (h - py + 1) // 2
-        if ny <= 0:
-            continue
+
+    def phase(pp):  # the fine pixels of one parity (py, px): disjoint, so the four run on threads
+        py, px = pp
+        ny, nx = (h - py + 1) // 2, (w - px + 1) // 2
+        if ny <= 0 or nx <= 0:
+            return
         dy = (2 * py - 1) / 4.0  # fine centre relative to its parent's centre, coarse units
-        for px in (0, 1):
-            nx = (w - px + 1) // 2
-            if nx <= 0:
-                continue
-            dx = (2 * px - 1) / 4.0
-            gf = None if g_fine is None else g_fine[py::2, px::2]
-            num = np.zeros((ny, nx), np.float32)
-            den = np.zeros((ny, nx), np.float32)
-            for oy in (-1, 0, 1):
-                wy = _tent(oy - dy)
-                for ox in (-1, 0, 1):
-                    ws = wy * _tent(ox - dx)
-                    sl = (slice(1 + oy, 1 + oy + ny), slice(1 + ox, 1 + ox + nx))
-                    if gcp is not None:
-                        diff = gcp[sl] - gf
-                        dd = diff * diff if diff.ndim == 2 else np.einsum("ijk,ijk->ij", diff, diff)
-                        r = np.exp(np.float32(-0.5) * dd)
-                        np.maximum(r, floor, out=r)
-                        r *= ws
-                    else:
-                        r = ws
-                    num += r * cp[sl]
-                    den += r
-            out[py::2, px::2] = num / den
+        dx = (2 * px - 1) / 4.0
+        gf = None if g_fine is None else g_fine[py::2, px::2]
+        num = np.zeros((ny, nx), np.float32)
+        den = np.zeros((ny, nx), np.float32)
+        for oy in (-1, 0, 1):
+            wy = _tent(oy - dy)
+            for ox in (-1, 0, 1):
+                ws = wy * _tent(ox - dx)
+                sl = (slice(1 + oy, 1 + oy + ny), slice(1 + ox, 1 + ox + nx))
+                if gcp is not None:
+                    diff = gcp[sl] - gf
+                    dd = diff * diff if diff.ndim == 2 else np.einsum("ijk,ijk->ij", diff, diff)
+                    r = np.exp(np.float32(-0.5) * dd)
+                    np.maximum(r, floor, out=r)
+                    r *= ws
+                else:
+                    r = ws
+                num += r * cp[sl]
+                den += r
+        out[py::2, px::2] = num / den
+
+    phases = [(0, 0), (0, 1), (1, 0), (1, 1)]
+    if h * w >= 1 << 16:
+        parallel(phase, phases)
+    else:  # small levels: not worth the threads
+        for pp in phases:
+            phase(pp)
     return out
 
 
@@ -1447,7 +1461,7 @@ def _finish(volume, z, index, *, interpolation, window, median, threshold_db, fi
             fit = _fit(volume, index, interpolation, z_fit, support, step, stash=first if keep else None)
         sub, sig, amp, valid, centre = fit
         amp_r = np.where(valid, amp, np.float32(0)).astype(np.float32)
-        rel, bad = _fit_error(volume, centre, sig, amp_r)
+        rel, bad = _by_rows(lambda rs: _fit_error(volume[:, rs], centre[rs], sig[rs], amp_r[rs]), volume.shape[1])
         r = _reliability_of(rel, bad, window)
         if not keep:
             rel = bad = None
