@@ -119,6 +119,35 @@ def test_follow_a_manifest_that_is_still_being_written(acquisition, tmp_path):
     np.testing.assert_allclose(got.depth, ref.depth, rtol=1e-4, atol=1e-3)  # up to float32 rounding
 
 
+def test_follow_waits_for_the_last_slices_whole_bracket(acquisition, tmp_path):
+    """An acquisition program that appends each frame's row as soon as the frame is written: the last
+    slice (``slices=N``, no later row to mark it complete) is taken only once it has as many frames as
+    the first slice, so its bracket is whole, and the result equals the complete stack's."""
+    acq, folder = acquisition
+    man = folder / "manifest.csv"
+    rows = man.read_text().splitlines(keepends=True)
+    live = tmp_path / "live"
+    (live / "frames").mkdir(parents=True)
+    out = live / "manifest.csv"
+    out.write_text(rows[0])
+    n_slices = len({r.split(",")[1] for r in rows[1:]})
+
+    def writer():
+        for r in rows[1:]:
+            name = r.split(",")[0]
+            shutil.copy(folder / name, live / name)
+            with open(out, "a") as fh:
+                fh.write(r)
+            time.sleep(0.03)
+
+    t = threading.Thread(target=writer)
+    t.start()
+    arrived = list(follow(out, slices=n_slices, timeout_s=5.0, poll_s=0.01))
+    t.join()
+    ref = hio.load_stack(man)
+    assert [len(a.frames) for a in arrived] == [len(s.frames) for s in ref.slices]
+
+
 def test_follow_gives_up_with_one_clear_error(tmp_path):
     from hdrsff.errors import HdrsffError
 

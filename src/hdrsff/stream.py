@@ -142,14 +142,16 @@ def follow(source, *, z_step: float | None = None, bracket: int = 1, pattern: st
     ``source`` is a CSV manifest (formats.md) that grows by rows, or a folder of images (natural
     name order, ``bracket`` consecutive images per z, exposures from EXIF, ``z_step`` apart).  A
     slice is complete when its frames exist, their size has not changed over one poll, and (for a
-    manifest) a row of a later z has appeared -- or, for the last slice, when ``slices`` slices
-    have arrived or nothing new has appeared for ``timeout_s`` seconds.  Raises
+    manifest) a row of a later z has appeared -- or, for the last slice, when it is slice number
+    ``slices`` and has as many frames as the first slice, or nothing new has appeared for
+    ``timeout_s`` seconds.  Raises
     :class:`hdrsff.errors.HdrsffError` (one line) for a malformed row or an unreadable image.
     """
     src = Path(source)
     seen = 0  # slices yielded
     idle_since = time.monotonic()
     sizes: dict[Path, int] = {}
+    first_count = 0  # frames of the first slice
 
     def stable(paths) -> bool:
         ok = True
@@ -171,7 +173,10 @@ def follow(source, *, z_step: float | None = None, bracket: int = 1, pattern: st
         progressed = False
         while seen < len(groups):
             z, frames, last_known = groups[seen]
-            final = not last_known or (slices is not None and seen == slices - 1 and len(frames) >= bracket)
+            # the last slice has no later row to mark it complete: it needs as many frames as the first
+            # slice (an acquisition program may append each frame's row as soon as the frame is written)
+            need = max(bracket, first_count or 1)
+            final = not last_known or (slices is not None and seen == slices - 1 and len(frames) >= need)
             idle = time.monotonic() - idle_since > timeout_s
             if not (final or idle) or not stable([f.source for f in frames]):
                 break
@@ -180,6 +185,8 @@ def follow(source, *, z_step: float | None = None, bracket: int = 1, pattern: st
             frames = [frames[i] for i in order]
             arrays = [arrays[i] for i in order]
             yield _Arrived(z, arrays, [f.exposure_s for f in frames], frames)
+            if seen == 0:
+                first_count = len(frames)
             seen += 1
             progressed = True
             idle_since = time.monotonic()
