@@ -148,6 +148,40 @@ def test_follow_waits_for_the_last_slices_whole_bracket(acquisition, tmp_path):
     assert [len(a.frames) for a in arrived] == [len(s.frames) for s in ref.slices]
 
 
+def test_follow_retries_a_file_whose_writer_paused(tmp_path):
+    """A frame that is still incomplete when its size has been stable for a poll (its writer paused)
+    is read again at the next polls instead of ending the run; a file that stays broken ends it,
+    after the timeout, with one error naming it."""
+    import cv2
+
+    from hdrsff.errors import HdrsffError
+
+    rng = np.random.default_rng(0)
+    img = (rng.random((64, 80)) * 255).astype(np.uint8)
+    ok, buf = cv2.imencode(".png", img)
+    data = buf.tobytes()
+    live = tmp_path / "live"
+    live.mkdir()
+    target = live / "img_0.png"
+
+    def writer():
+        target.write_bytes(data[: len(data) // 2])  # the first half, then a pause of many polls
+        time.sleep(0.25)
+        with open(target, "ab") as fh:
+            fh.write(data[len(data) // 2:])
+
+    t = threading.Thread(target=writer)
+    t.start()
+    got = list(follow(live, z_step=1.0, slices=1, timeout_s=3.0, poll_s=0.01))
+    t.join()
+    assert len(got) == 1 and np.array_equal(got[0].frames[0], img)
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    (broken / "img_0.png").write_bytes(data[: len(data) // 2])
+    with pytest.raises(HdrsffError, match="img_0.png"):
+        list(follow(broken, z_step=1.0, slices=1, timeout_s=0.3, poll_s=0.01))
+
+
 def test_follow_gives_up_with_one_clear_error(tmp_path):
     from hdrsff.errors import HdrsffError
 

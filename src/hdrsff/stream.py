@@ -34,7 +34,7 @@ import numpy as np
 
 from . import io as hio
 from ._threads import pmap
-from .errors import HdrsffError
+from .errors import HdrsffError, InputError
 
 __all__ = ["StreamingDepth", "reconstruct_stream", "follow", "stack_slices"]
 
@@ -180,7 +180,14 @@ def follow(source, *, z_step: float | None = None, bracket: int = 1, pattern: st
             idle = time.monotonic() - idle_since > timeout_s
             if not (final or idle) or not stable([f.source for f in frames]):
                 break
-            arrays = pmap(hio.read_image, [f.source for f in frames], 2)  # the bracket decoded two at a time
+            try:
+                arrays = pmap(hio.read_image, [f.source for f in frames], 2)  # the bracket decoded two at a time
+            except InputError:
+                # a file whose writer paused for longer than a poll is not complete yet: retried at the
+                # next polls; the error only once nothing has changed for timeout_s
+                if time.monotonic() - idle_since > timeout_s:
+                    raise
+                break
             order = np.argsort([f.exposure_s if f.exposure_s is not None else 0 for f in frames], kind="stable")
             frames = [frames[i] for i in order]
             arrays = [arrays[i] for i in order]
