@@ -114,13 +114,18 @@ def mesh_stride(depth_um, *, mask=None, step: int = 1, max_faces: int | None = N
     return s
 
 
-def _vertex_colours(colour, shape: tuple[int, int]) -> np.ndarray:
+def _vertex_colours(colour, shape: tuple[int, int], rows=None, cols=None) -> np.ndarray:
     """(H, W[, C]) image -> (H, W, 4) uint8 RGBA; float in [0, 1] (clipped), integers scaled by
-    their dtype's maximum (:func:`hdrsff.io.to_float`); grey is repeated into R, G, B."""
+    their dtype's maximum (:func:`hdrsff.io.to_float`); grey is repeated into R, G, B.  With
+    ``rows``, ``cols`` (equal-length index arrays): the (N, 4) colours of those pixels only, the
+    same values (the conversion is per pixel, so it is done after the gather)."""
     img = np.asarray(colour)
     if img.shape[:2] != tuple(shape) or img.ndim not in (2, 3) or (img.ndim == 3 and img.shape[2] not in (1, 3, 4)):
         raise ValueError(f"colour must be (H, W), (H, W, 1), (H, W, 3) or (H, W, 4) with (H, W) = {shape}, "
                          f"got shape {img.shape}")
+    if rows is not None:
+        img = img[rows, cols][:, None]  # (N, 1[, C]): a one-column image of the chosen pixels
+        shape = img.shape[:2]
     f = to_float(img)
     if f.ndim == 2:
         f = f[..., None]
@@ -130,8 +135,9 @@ def _vertex_colours(colour, shape: tuple[int, int]) -> np.ndarray:
         f = np.repeat(f, 3, axis=2)
     f = np.nan_to_num(f, nan=0.0, posinf=1.0, neginf=0.0)
     rgb = np.rint(np.clip(f, 0.0, 1.0) * np.float32(255.0)).astype(np.uint8)
-    alpha = np.full(shape + (1,), 255, dtype=np.uint8)
-    return np.concatenate([rgb, alpha], axis=2)
+    alpha = np.full(tuple(shape) + (1,), 255, dtype=np.uint8)
+    out = np.concatenate([rgb, alpha], axis=2)
+    return out[:, 0] if rows is not None else out
 
 
 def depth_to_mesh(depth_um, *, pixel_size_um: float = 1.0, colour=None, mask=None, step: int = 1,
@@ -270,7 +276,7 @@ def mesh_arrays(depth_um, *, pixel_size_um: float = 1.0, colour=None, mask=None,
 
     rgba = None
     if colour is not None:
-        rgba = _vertex_colours(colour, (H, W))[rows[vr], cols[vc]]
+        rgba = _vertex_colours(colour, (H, W), rows[vr], cols[vc])
     return MeshArrays(vertices, faces, rgba, int(stride), px)
 
 
@@ -338,7 +344,7 @@ def write_surface_ply(path, depth_um, *, pixel_size_um: float = 1.0, colour=None
     vert[:, 1] = ((H - 1 - rows[vr]) if flip_y else rows[vr]) * px
     vert[:, 2] = np.asarray(sub, np.float64).reshape(-1)[vflat] if sub.dtype != np.float32 else sub.reshape(-1)[vflat]
     if colour is not None:
-        rgba = _vertex_colours(colour, (H, W))[rows[vr], cols[vc]]  # (n_v, 4) uint8
+        rgba = _vertex_colours(colour, (H, W), rows[vr], cols[vc])  # (n_v, 4) uint8
         vert.view(np.uint8).reshape(n_v, 16)[:, 12:] = rgba
     del vr, vc
     # faces: a count byte (3) and three little-endian int32 indices, 13 bytes each
