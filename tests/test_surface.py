@@ -269,3 +269,18 @@ def test_direct_ply_writer_equals_mesh_arrays_then_write_ply(tmp_path, kw):
     a = write_ply(tmp_path / "a.ply", mesh_arrays(depth, **kw)).read_bytes()
     b = write_surface_ply(tmp_path / "b.ply", depth, **kw).read_bytes()
     assert len(a) > 1000 and a == b
+
+
+def test_vertex_colours_at_chosen_pixels_equal_the_whole_image_conversion():
+    from hdrsff.surface import _vertex_colours
+
+    rng = np.random.default_rng(5)
+    grey = rng.random((40, 30), dtype=np.float32) * 1.2 - 0.1
+    grey[3, 4], grey[5, 6] = np.nan, np.inf
+    images = [grey, (rng.random((40, 30, 3)) * 65535).astype(np.uint16),
+              (rng.random((40, 30, 4)) * 255).astype(np.uint8), grey[..., None]]
+    r = rng.integers(0, 40, 500)
+    c = rng.integers(0, 30, 500)
+    r[:2], c[:2] = (3, 5), (4, 6)
+    for img in images:
+        assert np.array_equal(_vertex_colours(img, (40, 30), r, c), _vertex_colours(img, (40, 30))[r, c])
