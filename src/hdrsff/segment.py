@@ -126,9 +126,13 @@ def focus_features(volume, eps_rel: float = 1e-6) -> tuple[np.ndarray, np.ndarra
     peak : (H, W) intp
         ``argmax_k FM_k``, the coarse depth as a slice index (first maximum on ties).
     """
+    return _features(_check_volume(volume), eps_rel)[:3]
+
+
+def _features(v, eps_rel: float = 1e-6):
+    """:func:`focus_features` of a checked volume, and ``max_k FM_k`` (its floor mask's input)."""
     from .focus.depth import argmax_z
 
-    v = _check_volume(volume)
     idx, vmax = argmax_z(v)  # np.argmax along the strided first axis is 3x slower
     vmax = vmax.astype(np.float32, copy=False)
     peak = idx.astype(np.intp) if not np.isnan(vmax).any() else np.argmax(v, axis=0)  # NaN: NumPy's rule
@@ -137,7 +141,7 @@ def focus_features(volume, eps_rel: float = 1e-6) -> tuple[np.ndarray, np.ndarra
     eps = np.float32(max(eps_rel * top, np.finfo(np.float32).tiny))
     f1 = np.log(np.maximum(vmax, 0.0) + eps).astype(np.float32)
     f2 = np.where(vmean > 0, vmax / np.maximum(vmean, eps), 1.0).astype(np.float32)
-    return f1, f2, peak
+    return f1, f2, peak, vmax
 
 
 @dataclass(frozen=True)
@@ -748,8 +752,8 @@ def segment_specimen(volume, *, image=None, method: str = "auto", grabcut: bool 
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     v = _check_volume(volume)
     _, H, W = v.shape
-    f1, f2, peak = focus_features(v)
-    floor = floor_mask(v.max(axis=0))
+    f1, f2, peak, vmax = _features(v)
+    floor = floor_mask(vmax)
     need_image = method in ("intensity", "both", "all") or grabcut
     if need_image and image is None:
         raise ValueError(f"method={method!r}{' with grabcut' if grabcut else ''} needs the image")
