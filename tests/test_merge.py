@@ -236,3 +236,25 @@ def test_agrees_with_the_direct_estimator(grey_scene, grey_calibrated):
     ok = np.isfinite(want)
     assert ok.mean() > 0.9
     np.testing.assert_allclose(got[ok], want[ok], rtol=5e-5)
+
+
+def test_no_usable_exposure_fallback_per_channel():
+    """Where a channel has no usable exposure its radiance is the shortest exposure's (something was
+    clipped high: a lower bound) or the longest's (all dark), through that channel's response."""
+    rng = np.random.default_rng(4)
+    t = np.array([0.004, 0.016, 0.064])
+    frames = rng.integers(20, 230, (3, 24, 32, 3)).astype(np.uint8)
+    frames[:, :6, :, 0] = 255  # red clipped in every exposure
+    frames[:, 6:9, :, 1] = rng.integers(0, 2, (3, 3, 32))  # green dark in every exposure
+    frames[0, 9:12, :, 2], frames[1:, 9:12, :, 2] = 1, 252  # blue: one dark, the others clipped
+    g = np.cumsum(rng.uniform(0.01, 0.05, (256, 3)), axis=0)
+    resp = Response(np.log(g) - np.log(g[128]), "test")
+    m = merge_bracket(frames, t, resp)
+    x = resp.lut()
+    usable = ((frames >= 3) & (frames <= HIGH)).any(axis=0)
+    assert (~usable).sum() == 6 * 32 + 3 * 32 + 3 * 32
+    for ch in range(3):
+        none = ~usable[..., ch]
+        hi = (frames[..., ch] > HIGH).any(axis=0)
+        ref = np.where(hi, x[frames[0, ..., ch], ch] / np.float32(t[0]), x[frames[2, ..., ch], ch] / np.float32(t[2]))
+        assert np.array_equal(m.radiance[..., ch][none], ref[none].astype(np.float32))

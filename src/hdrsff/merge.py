@@ -178,15 +178,14 @@ def merge_bracket(frames, exposures_s, response: Response | None = None, *, bit_
     fmax, fmin = f.max(axis=0), f.min(axis=0)  # (H, W, C), over the bracket
     any_hi = fmax > hi
     none = ~(((f >= lo) & (f <= hi)).any(axis=0)) if weights == "hat" else ~np.isfinite(var_e)
-    if none.any():
+    if none.any():  # evaluated at those pixels only
         i_short, i_long = int(np.argmin(t)), int(np.argmax(t))
-        fb = np.empty((h, w, c), np.float32)
-        for ch in range(c):
-            cc = min(ch, cr - 1)
-            x_s = _table(lut[:, cc], np.ascontiguousarray(f[i_short, ..., ch])) / np.float32(t[i_short])
-            x_l = _table(lut[:, cc], np.ascontiguousarray(f[i_long, ..., ch])) / np.float32(t[i_long])
-            fb[..., ch] = np.where(any_hi[..., ch], x_s, x_l)
-        e = np.where(none, fb, e).astype(np.float32)
+        sel = np.nonzero(none)
+        col = np.minimum(sel[2], cr - 1)  # the response's channel of each
+        lut32 = np.asarray(lut, np.float32)
+        x_s = lut32[f[i_short][sel], col] / np.float32(t[i_short])
+        x_l = lut32[f[i_long][sel], col] / np.float32(t[i_long])
+        e[sel] = np.where(any_hi[sel], x_s, x_l)
     clip_hi, clip_lo = (fmin > hi)[None], (fmax < lo)[None]
     wsum = wsum_all
     sat_c = clip_hi[0]
@@ -206,15 +205,6 @@ def merge_bracket(frames, exposures_s, response: Response | None = None, *, bit_
 
     rad = e if c > 1 else e[..., 0]
     return MergeResult(np.ascontiguousarray(rad, dtype=np.float32), saturated, underexposed, confidence)
-
-
-def _table(values: np.ndarray, plane: np.ndarray) -> np.ndarray:
-    """``values[plane]`` for an integer plane: ``cv2.LUT`` for 8 bits (SIMD), ``np.take`` else."""
-    if plane.dtype == np.uint8 and values.shape[0] == 256:
-        import cv2
-
-        return cv2.LUT(plane, np.ascontiguousarray(values, np.float32))
-    return np.take(np.asarray(values, np.float32), plane)
 
 
 class _QVarTable:
