@@ -180,12 +180,12 @@ def merge_bracket(frames, exposures_s, response: Response | None = None, *, bit_
     none = ~(((f >= lo) & (f <= hi)).any(axis=0)) if weights == "hat" else ~np.isfinite(var_e)
     if none.any():  # evaluated at those pixels only
         i_short, i_long = int(np.argmin(t)), int(np.argmax(t))
-        sel = np.nonzero(none)
-        col = np.minimum(sel[2], cr - 1)  # the response's channel of each
+        sel = np.flatnonzero(none)  # into the (H, W, C) planes, which are contiguous
+        col = np.minimum(sel % c, cr - 1)  # the response's channel of each
         lut32 = np.asarray(lut, np.float32)
-        x_s = lut32[f[i_short][sel], col] / np.float32(t[i_short])
-        x_l = lut32[f[i_long][sel], col] / np.float32(t[i_long])
-        e[sel] = np.where(any_hi[sel], x_s, x_l)
+        x_s = lut32[f[i_short].reshape(-1)[sel], col] / np.float32(t[i_short])
+        x_l = lut32[f[i_long].reshape(-1)[sel], col] / np.float32(t[i_long])
+        e.reshape(-1)[sel] = np.where(any_hi.reshape(-1)[sel], x_s, x_l)
     clip_hi, clip_lo = (fmin > hi)[None], (fmax < lo)[None]
     wsum = wsum_all
     sat_c = clip_hi[0]
