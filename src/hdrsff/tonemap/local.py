@@ -435,9 +435,10 @@ def local_outputs(radiance, *, decades: float = SFF_DECADES, to_ref=None, to_nat
     rad = np.asarray(radiance, dtype=np.float32)
     if not (rad.ndim == 3 or (rad.ndim == 4 and rad.shape[-1] == 3)):
         raise ValueError(f"radiance must be a (P, H, W) or (P, H, W, 3) stack, got shape {rad.shape}")
-    if not np.isfinite(rad).all():
+    lo, hi = (float(rad.min()), float(rad.max())) if rad.size else (0.0, 0.0)  # NaN propagates, +-inf shows
+    if not (math.isfinite(lo) and math.isfinite(hi)):
         raise ValueError("radiance contains NaN or infinite values")
-    if rad.size and float(rad.min()) < 0:  # merged radiance is >= 0: no copy then
+    if lo < 0:  # merged radiance is >= 0: no copy then
         rad = np.maximum(rad, 0)
     colour = rad.ndim == 4
     lum = luminance(rad, colour=colour)
