@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test bench clean setup
+.PHONY: demo test bench clean setup bytecode
 
 setup: $(STAMP)
 
@@ -14,13 +14,18 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e ".[test]"
 	touch $(STAMP)
 
-demo: $(STAMP)
+# the package's bytecode, as `pip install` writes it for an installed package (an editable checkout
+# otherwise compiles every module at every start where PYTHONDONTWRITEBYTECODE is set)
+bytecode: $(STAMP)
+	$(PY) -m compileall -q src >/dev/null
+
+demo: bytecode
 	$(PY) -m hdrsff.demo --out demo-out
 
-test: $(STAMP)
+test: bytecode
 	$(PY) -m pytest -q -n 2 tests
 
-bench: $(STAMP)
+bench: bytecode
 	$(PY) benchmarks/bench_focus.py
 	$(PY) benchmarks/bench_reconstruct.py
 	$(PY) benchmarks/bench_hdr.py

@@ -31,6 +31,10 @@ def main() -> None:
                     help="also print when each stage ran, slice by slice (benchmarks/trace_stream.py; the "
                          "process then exits through the interpreter's teardown, a little later)")
     args = ap.parse_args()
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from _bytecode import bytecompile
+
+    bytecompile()  # hdrsff timed as installed: its modules' bytecode written (benchmarks/_bytecode.py)
     from hdrsff.simulate import simulate, write_acquisition
 
     with tempfile.TemporaryDirectory() as tmp:

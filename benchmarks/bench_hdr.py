@@ -125,6 +125,10 @@ def main():
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--big", action="store_true", help="also a 30-slice 2-megapixel stack")
     args = ap.parse_args()
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from _bytecode import bytecompile
+
+    bytecompile()  # hdrsff timed as installed: its modules' bytecode written (benchmarks/_bytecode.py)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         runs = [bench(1024, 768, 14, args.repeat, tmp, "70-frame")]

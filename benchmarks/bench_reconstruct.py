@@ -51,6 +51,10 @@ def main():
     ap.add_argument("--height", type=int, default=768)
     ap.add_argument("--slices", type=int, default=14)
     args = ap.parse_args()
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from _bytecode import bytecompile
+
+    bytecompile()  # hdrsff timed as installed: its modules' bytecode written (benchmarks/_bytecode.py)
     from hdrsff.simulate import simulate, write_acquisition
 
     with tempfile.TemporaryDirectory() as tmp:
