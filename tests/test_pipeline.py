@@ -249,3 +249,29 @@ def test_keep_radiance_false_frees_it_and_changes_nothing_else(tmp_path):
         np.testing.assert_array_equal(getattr(kept, name), getattr(freed, name))
     with pytest.raises(HdrsffError, match="keep_radiance"):
         write_outputs(freed, tmp_path / "o", save_radiance=True, report=False, mesh=False)
+
+
+def test_the_command_caps_malloc_arenas_unless_the_user_set_them(monkeypatch):
+    """``hdrsff`` (cli.run) asks glibc for one malloc arena per worker thread (M_ARENA_MAX = -8),
+    and leaves the allocator alone when MALLOC_ARENA_MAX is already set."""
+    import ctypes
+    import sys
+
+    from hdrsff import _threads, cli
+
+    calls = []
+
+    class FakeLibc:
+        def mallopt(self, param, value):
+            calls.append((param.value, value.value))
+            return 1
+
+    monkeypatch.setattr(ctypes, "CDLL", lambda name: FakeLibc())
+    monkeypatch.setattr(sys, "platform", "linux")
+    monkeypatch.setattr(_threads, "workers", lambda: 3)
+    monkeypatch.delenv("MALLOC_ARENA_MAX", raising=False)
+    cli._cap_malloc_arenas()
+    assert calls == [(-8, 3)]
+    monkeypatch.setenv("MALLOC_ARENA_MAX", "8")
+    cli._cap_malloc_arenas()
+    assert calls == [(-8, 3)]
