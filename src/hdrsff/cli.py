@@ -429,7 +429,7 @@ def _cap_malloc_arenas() -> None:
     unless ``MALLOC_ARENA_MAX`` is set.  The stages start short-lived thread pools; glibc gives
     each concurrent thread an arena of its own, and every arena keeps the large arrays it freed:
     peak memory rose by ~70 MB at 70 frames and ~150 MB at 2 MP, and the fresh pages cost time
-    (measured: 498-531 -> 433-458 MB, wall -6 %).  Only for the ``hdrsff`` command: a process that
+    (measured: 498-531 -> 424-461 MB, wall -6 %).  Only for the ``hdrsff`` command: a process that
     imports the library keeps its own allocator settings.  Nothing happens off glibc."""
     if os.environ.get("MALLOC_ARENA_MAX") or not sys.platform.startswith("linux"):
         return

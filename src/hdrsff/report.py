@@ -781,7 +781,7 @@ def write_page(path, page: str) -> Path:
 
 @functools.lru_cache(maxsize=1)
 def _plotly_js() -> str:
-    """plotly.js (3.5 MB), safe to inline in a ``<script>`` element; read once per process.
+    """plotly.js (~4.8 MB), safe to inline in a ``<script>`` element; read once per process.
 
     The file ``plotly.offline.get_plotlyjs()`` returns, read directly (importing plotly.offline
     costs ~50 ms); through plotly.offline if the package is laid out otherwise."""
