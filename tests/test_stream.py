@@ -88,30 +88,41 @@ def test_stream_is_as_accurate_as_the_batch_pipeline(acquisition):
     assert s.all_in_focus.shape == h.shape and 0 <= s.all_in_focus.min() and s.all_in_focus.max() <= 1
 
 
-def test_follow_a_manifest_that_is_still_being_written(acquisition, tmp_path):
-    """Rows and images appear one slice at a time; the result equals the complete stack's."""
-    acq, folder = acquisition
-    man = folder / "manifest.csv"
-    rows = man.read_text().splitlines(keepends=True)
+def _acquire_live(folder, tmp_path, batches, pause_s):
+    """Start writing an acquisition into ``tmp_path / "live"`` as a camera program would: for each batch
+    of manifest rows, their images are copied, then the rows appended; returns (writer thread, manifest)."""
+    rows = (folder / "manifest.csv").read_text().splitlines(keepends=True)
     live = tmp_path / "live"
     (live / "frames").mkdir(parents=True)
     out = live / "manifest.csv"
     out.write_text(rows[0])
-    by_z: dict = {}
-    for r in rows[1:]:
-        by_z.setdefault(r.split(",")[1], []).append(r)
 
     def writer():
-        for z, rs in by_z.items():
+        for rs in batches:
             for r in rs:
                 name = r.split(",")[0]
                 shutil.copy(folder / name, live / name)
             with open(out, "a") as fh:
                 fh.writelines(rs)
-            time.sleep(0.05)
+            time.sleep(pause_s)
 
     t = threading.Thread(target=writer)
     t.start()
+    return t, out
+
+
+def _rows(folder):
+    return (folder / "manifest.csv").read_text().splitlines(keepends=True)[1:]
+
+
+def test_follow_a_manifest_that_is_still_being_written(acquisition, tmp_path):
+    """Rows and images appear one slice at a time; the result equals the complete stack's."""
+    acq, folder = acquisition
+    man = folder / "manifest.csv"
+    by_z: dict = {}
+    for r in _rows(folder):
+        by_z.setdefault(r.split(",")[1], []).append(r)
+    t, out = _acquire_live(folder, tmp_path, list(by_z.values()), 0.05)
     got = reconstruct_stream(follow(out, slices=len(by_z), timeout_s=5.0, poll_s=0.01), source=out)
     t.join()
     ref = reconstruct_stream(stack_slices(hio.load_stack(man)), source=man)
@@ -122,29 +133,14 @@ def test_follow_a_manifest_that_is_still_being_written(acquisition, tmp_path):
 def test_follow_waits_for_the_last_slices_whole_bracket(acquisition, tmp_path):
     """An acquisition program that appends each frame's row as soon as the frame is written: the last
     slice (``slices=N``, no later row to mark it complete) is taken only once it has as many frames as
-    the first slice, so its bracket is whole, and the result equals the complete stack's."""
+    the first slice, so every bracket arrives whole."""
     acq, folder = acquisition
-    man = folder / "manifest.csv"
-    rows = man.read_text().splitlines(keepends=True)
-    live = tmp_path / "live"
-    (live / "frames").mkdir(parents=True)
-    out = live / "manifest.csv"
-    out.write_text(rows[0])
-    n_slices = len({r.split(",")[1] for r in rows[1:]})
-
-    def writer():
-        for r in rows[1:]:
-            name = r.split(",")[0]
-            shutil.copy(folder / name, live / name)
-            with open(out, "a") as fh:
-                fh.write(r)
-            time.sleep(0.03)
-
-    t = threading.Thread(target=writer)
-    t.start()
+    rows = _rows(folder)
+    n_slices = len({r.split(",")[1] for r in rows})
+    t, out = _acquire_live(folder, tmp_path, [[r] for r in rows], 0.03)
     arrived = list(follow(out, slices=n_slices, timeout_s=5.0, poll_s=0.01))
     t.join()
-    ref = hio.load_stack(man)
+    ref = hio.load_stack(folder / "manifest.csv")
     assert [len(a.frames) for a in arrived] == [len(s.frames) for s in ref.slices]
 
 
