@@ -103,3 +103,24 @@ def test_bad_arguments(cone):
         all_in_focus(s.stack, vol, r, method="laplacian-pyramid")
     with pytest.raises(ValueError):
         all_in_focus(s.stack, vol, r, softness=-1)
+
+
+def test_all_in_focus_on_row_blocks_equals_one_pass(monkeypatch):
+    """The Gaussian blend evaluated on image row blocks in threads gives the one-pass values, for grey
+    float and colour 8-bit slices."""
+    from hdrsff import _threads
+    from hdrsff.focus.depth import DepthResult
+    from hdrsff.fusion import all_in_focus
+
+    rng = np.random.default_rng(2)
+    p, h, w = 7, 200, 90
+    sub = (rng.random((h, w)) * (p - 1)).astype(np.float32)
+    res = DepthResult(depth=sub * 3, index=np.rint(sub).astype(np.int32), subslice=sub,
+                      reliability=np.full((h, w), 20, np.float32), reliable=rng.random((h, w)) > 0.3,
+                      peak=np.ones((h, w), np.float32), sigma=(1 + rng.random((h, w))).astype(np.float32),
+                      z=np.arange(p, dtype=np.float32) * 3, threshold_db=6.0)
+    stacks = [rng.random((p, h, w), dtype=np.float32), (rng.random((p, h, w, 3)) * 255).astype(np.uint8)]
+    threaded = [all_in_focus(s, None, res) for s in stacks]
+    monkeypatch.setattr(_threads, "workers", lambda: 1)
+    for s, t in zip(stacks, threaded):
+        assert np.array_equal(all_in_focus(s, None, res), t)

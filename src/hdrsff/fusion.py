@@ -101,14 +101,28 @@ def all_in_focus(images, volume, result: DepthResult, *, softness: float = 1.0, 
             reach = 5.0 * float(s)
             lo, hi = float(d.min()), float(d.max())
             inv = np.float32(-0.5) / (s * s)
-            t0 = d - np.rint(d)  # offset to the nearest slice: its weight is 1 (no underflow)
-            t0 *= t0
-            for k in range(p):
-                if k < lo - reach or k > hi + reach:
-                    continue
-                t = np.float32(k) - d
-                wk = np.exp((t * t - t0) * inv)
-                add(k, wk)
+            ks = [k for k in range(p) if lo - reach <= k <= hi + reach]
+            for k in ks:
+                if np.shape(images[k]) != first.shape:
+                    raise ValueError(f"slice {k} has shape {np.shape(images[k])}, expected {first.shape}")
+
+            def rows(rs):  # per pixel: image row blocks on threads give the same sums
+                dr = d[rs]
+                t0 = dr - np.rint(dr)  # offset to the nearest slice: its weight is 1 (no underflow)
+                t0 *= t0
+                a, ws = acc[rs], wsum[rs]
+                for k in ks:
+                    t = np.float32(k) - dr
+                    wk = np.exp((t * t - t0) * inv)
+                    img = np.asarray(images[k][rs], dtype=np.float32)
+                    np.add(a, img * (wk[..., None] if img.ndim == 3 else wk), out=a)
+                    np.add(ws, wk, out=ws)
+
+            from ._threads import parallel, workers
+
+            n = max(1, min(workers(), h // 64))
+            edges = np.linspace(0, h, n + 1).round().astype(int)
+            parallel(rows, [slice(int(edges[i]), int(edges[i + 1])) for i in range(n)])
     elif method == "fstack":
         if volume is None:
             raise ValueError("method='fstack' needs the focus volume")
