@@ -283,3 +283,65 @@ def test_pool_stage_keeps_order_and_raises_errors():
 
     with pytest.raises(ValueError, match="bad slice 3"):
         list(_stage_pool(iter(range(6)), boom, 2))
+
+
+@pytest.fixture(scope="module")
+def letter_512(tmp_path_factory):
+    from hdrsff.simulate.acquire import simulate, write_acquisition
+
+    root = tmp_path_factory.mktemp("letter")
+    acq = simulate("letter", height=384, width=512, seed=0)
+    write_acquisition(acq, root / "acq")
+    return acq, root / "acq"
+
+
+def test_stream_batch_depth_has_the_defaults_accuracy(letter_512):
+    """``depth="batch"`` (the focus maps kept, the batch estimator and segmentation at the end): on the
+    simulated letter at the experiments' size its depth error is close to the batch defaults' and well
+    below the running state's (measured: defaults 0.218, running 0.322, batch 0.226 z-steps), and its
+    specimen mask matches the batch one."""
+    import tifffile
+
+    from hdrsff.pipeline import reconstruct
+    from hdrsff.segment import mask_iou
+
+    acq, folder = letter_512
+    st = hio.load_stack(folder / "manifest.csv")
+    truth = tifffile.imread(folder / "truth" / "height_um.tiff")
+    dz = float(np.mean(np.diff(acq.z_um)))
+
+    def rmse(rec):
+        return float(np.sqrt(np.mean((rec.depth - truth) ** 2))) / dz
+
+    defaults = reconstruct(st)
+    running = reconstruct_stream(stack_slices(st), source=folder)
+    batch = reconstruct_stream(stack_slices(st), source=folder, depth="batch")
+    assert rmse(batch) <= 1.1 * rmse(defaults)
+    assert rmse(batch) <= 0.8 * rmse(running)
+    assert mask_iou(batch.mask, defaults.mask) > 0.97 and running.mask.all()  # the running state: no mask
+    assert batch.params["depth"] == "batch" and batch.params["segment"]
+
+
+def test_cli_stream_depth_batch(acquisition, tmp_path):
+    import json
+
+    import cv2
+    from typer.testing import CliRunner
+
+    from hdrsff.cli import app
+
+    _, folder = acquisition
+    out = tmp_path / "o"
+    res = CliRunner().invoke(app, ["reconstruct", str(folder / "manifest.csv"), "--out", str(out), "--stream",
+                                   "--stream-depth", "batch", "-q", "--no-report"])
+    assert res.exit_code == 0, res.output
+    assert json.loads((out / "summary.json").read_text())["parameters"]["depth"] == "batch"
+    mask = cv2.imread(str(out / "mask.png"), cv2.IMREAD_UNCHANGED)
+    assert 0.05 < (mask > 0).mean() < 0.98  # the specimen segmented, not the whole frame
+    import subprocess
+    import sys
+
+    bad = subprocess.run([sys.executable, "-m", "hdrsff", "reconstruct", str(folder / "manifest.csv"), "--out",
+                          str(tmp_path / "b"), "--stream", "--stream-depth", "fast", "-q"], capture_output=True, text=True)
+    assert bad.returncode != 0 and "--stream-depth" in bad.stderr and "Traceback" not in bad.stderr
+    assert not (tmp_path / "b").exists()  # refused before any work

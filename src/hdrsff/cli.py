@@ -61,7 +61,8 @@ def reconstruct(
     no_report: bool = typer.Option(False, "--no-report", help="Do not write report.html."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
     follow: bool = typer.Option(False, "--follow", help="Process the slices as they are written (a growing manifest, or a folder with --z-step) and finish when --slices have arrived or nothing new came for --follow-timeout s. Implies --stream."),
-    stream: bool = typer.Option(False, "--stream", help="Streaming reconstruction: every slice processed once as it is read, memory independent of the number of slices (3-point peak fit, no segmentation)."),
+    stream: bool = typer.Option(False, "--stream", help="Streaming reconstruction: every slice processed once as it is read, memory independent of the number of slices (3-point peak fit, no segmentation; see --stream-depth)."),
+    stream_depth: str = typer.Option("running", "--stream-depth", help="--stream/--follow: running (per-pixel running state, memory independent of the number of slices) | batch (the focus maps kept, then the batch depth estimator and segmentation: about the defaults' accuracy, ~1 s more after the last slice, memory growing with the slices)."),
     slices: Optional[int] = typer.Option(None, "--slices", help="--follow: number of slices to expect."),
     follow_timeout: float = typer.Option(10.0, "--follow-timeout", help="--follow: seconds without a new image that end the stack."),
 ):
@@ -70,6 +71,8 @@ def reconstruct(
 
     from . import pipeline
 
+    if stream_depth not in ("running", "batch"):
+        raise HdrsffError(f"--stream-depth must be running or batch, not {stream_depth!r}")
     if out_dir.exists() and not out_dir.is_dir():
         raise HdrsffError(f"{out_dir}: exists and is not a folder (--out must be a folder)")
     _preload(report=not no_report, mesh=not no_mesh and mesh_format != "ply")
@@ -97,7 +100,8 @@ def reconstruct(
                     kw["bracket"] = bracket
                 src = streaming.stack_slices(hio.load_stack(stack, z_step=z_step, **kw))
             rec = streaming.reconstruct_stream(src, focus=focus, window=window, response=resp, align=align,
-                                               align_model=align_model, progress=progress, source=stack)
+                                               align_model=align_model, progress=progress, source=stack,
+                                               depth=stream_depth)
         else:
             rec = pipeline.reconstruct(
                 stack, focus=focus, window=window, method=method, aggregation=aggregation,

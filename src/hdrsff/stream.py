@@ -270,7 +270,8 @@ def _follow_groups(src: Path, *, z_step, bracket, pattern):
 
 
 def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9, response=None,
-                       align: bool = True, align_model: str = "similarity", progress=None, source=None):
+                       align: bool = True, align_model: str = "similarity", progress=None, source=None,
+                       depth: str = "running"):
     """Depth, reliability and the all-in-focus image from slices that arrive one at a time.
 
     Parameters
@@ -287,6 +288,17 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
     progress : callable(stage, done, total), optional
     source : path, optional
         What the slices came from (for ``summary.json``).
+    depth : {"running", "batch"}
+        ``"running"``: the per-pixel running state (memory independent of the number of slices).
+        ``"batch"``: every slice's focus map and focus image are kept (two float32 stacks) and,
+        once the last slice is in, the batch estimator :func:`hdrsff.focus.depth.estimate_depth`
+        runs on them with the pipeline's settings (adaptive peak fit, Pertuz's reliability, the
+        end, bimodality, floor and halo gates, the halo re-pick, the fill) and the specimen is
+        segmented (:func:`hdrsff.segment.segment_specimen`, beside it): close to the batch
+        defaults' accuracy from the streamed slices, for memory that grows with the number of
+        slices and ~1 s more after the last one on two cores.  FS-LTMO then keeps its first look's
+        statistics (one mapping for the stack: the halo test compares window means across z).
+        The all-in-focus image is still blended at the running peak.
 
     Returns
     -------
@@ -322,6 +334,12 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
         raise HdrsffError(f"unknown alignment model {align_model!r}; choose one of {', '.join(MODELS)}")
     if window < 1 or window % 2 == 0:
         raise HdrsffError(f"--window must be a positive odd number of pixels, got {window}")
+    if depth not in ("running", "batch"):
+        raise HdrsffError(f"--stream-depth must be 'running' or 'batch', not {depth!r}")
+    depth_mode = depth  # (``depth`` is the depth map below)
+    keep = depth_mode == "batch"
+    kept_maps: list = []  # depth="batch": the focus maps (slice-0 grid) and focus images (own grid)
+    kept_images: list = []
     progress = progress or (lambda *a: None)
     timer = _Timer()
     pw = 1 if op.name in POINT_OPERATORS else 3
@@ -348,15 +366,17 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
         with timer("focus"):
             f = focus_volume(focus_img[None], op.name, pw)[0]
             f = aggregate_slice(f, focus_img, r, inv) if r > 0 else f
-            hm, hs = halo_state.statistics(focus_img)  # the halo test's window statistics, own grid
+            # the halo test's window statistics, own grid (depth="batch": the batch estimator's)
+            hm, hs = (None, None) if keep else halo_state.statistics(focus_img)
         if align and k > 0:
             with timer("align"):
                 shp = geom["shape"]
                 f = warp_slice(f, m_k, shp, interpolation=cv2.INTER_LINEAR, clip=False)
-                hm = warp_slice(hm, m_k, shp, interpolation=cv2.INTER_LINEAR, clip=False)
-                hs = warp_slice(hs, m_k, shp, interpolation=cv2.INTER_LINEAR, clip=False)
+                if not keep:
+                    hm = warp_slice(hm, m_k, shp, interpolation=cv2.INTER_LINEAR, clip=False)
+                    hs = warp_slice(hs, m_k, shp, interpolation=cv2.INTER_LINEAR, clip=False)
                 display = warp_slice(display, m_k, shp, interpolation=cv2.INTER_CUBIC)
-        return [(k, sl, m_k, info, display, f, hm, hs)]
+        return [(k, sl, m_k, info, display, f, hm, hs, focus_img if keep else None)]
 
     def measure(k: int, display: np.ndarray, f: np.ndarray, hm: np.ndarray, hs: np.ndarray):
         """Slice k's focus map (slice-0 grid) -> the running state; its display image likewise."""
@@ -364,7 +384,8 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
         with timer("depth"):
             was_prev = state.index == k - 1 if k > 0 else None
             new = state.push(f, arrived[k].z_um)
-            halo_state.fold(hm, hs, new)
+            if hm is not None:
+                halo_state.fold(hm, hs, new)
             d3 = display if display.ndim == 3 else display[..., None]
             if k == 0:
                 disp_best = d3.copy()
@@ -446,7 +467,11 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
             return [(k, *meta.pop(k), *plain)]
         with timer("tonemap"):
             if tm_box[0] is None:
-                tm_box[0] = StreamingLocal([rad], focus=True)
+                # depth="batch": one mapping for the whole stack (the first look's statistics, not refined as
+                # slices arrive): the batch estimator's halo test compares the focus images' window means
+                # across z, which a mapping that changes from slice to slice shifts (screw, 70 frames: depth
+                # RMSE 1.953 refined -> 1.758 z-steps; the running state's 2.881 -> 2.874)
+                tm_box[0] = StreamingLocal([rad], focus=True, refine=not keep)
             out = tm_box[0].push(rad)
         return [(j, *meta.pop(j), v, g) for j, v, g in out]
 
@@ -469,7 +494,7 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
             item = next(stage, None)
         if item is None:
             break
-        j, sl, m_j, info, v, f, hm, hs = item
+        j, sl, m_j, info, v, f, hm, hs, img = item
         if j == 0:
             shape, dtype, channels = geom["shape"], geom["dtype"], geom["channels"]
         arrived.append(sl)
@@ -477,6 +502,9 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
         if info is not None:
             pairs.append(info)
         measure(j, v, f, hm, hs)
+        if keep:
+            kept_maps.append(f)
+            kept_images.append(img)
         n += 1
         progress("streaming", n, n)
     response = resp_box[0]
@@ -494,12 +522,21 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
         t = (sub - idx.astype(np.float32))[..., None]
         aif = np.where(t >= 0, disp_best * (1 - t) + disp_after * t, disp_best * (1 + t) - disp_before * t)
         aif = np.clip(aif, 0, 1).astype(np.float32)
-        reliable = rel >= np.float32(_PEAK_RATIO_DB)
-        if P >= 3:  # peaks that are a brighter neighbour's defocused edge (hdrsff.focus.depth.halo)
-            reliable &= ~halo_state.result()
-        depth0 = index_to_z(sub, z)  # the fractional index runs along the arrival order
         guide = disp_best.mean(axis=-1)
-        depth0 = fill_unreliable(depth0, reliable, guide)
+        batch = mask0 = None
+        if keep:  # the batch estimator on the kept slices (slice-0 grid)
+            hdr = any(len(a.frames) > 1 for a in arrived)
+            batch, mask0 = _batch_depth(kept_maps, kept_images, maps if align else None, z, op.name, window, guide,
+                                        hdr)
+            kept_maps.clear()
+            kept_images.clear()
+            depth0, rel, reliable, sub, idx = batch.depth, batch.reliability, batch.reliable, batch.subslice, batch.index
+        else:
+            reliable = rel >= np.float32(_PEAK_RATIO_DB)
+            if P >= 3:  # peaks that are a brighter neighbour's defocused edge (hdrsff.focus.depth.halo)
+                reliable &= ~halo_state.result()
+            depth0 = index_to_z(sub, z)  # the fractional index runs along the arrival order
+            depth0 = fill_unreliable(depth0, reliable, guide)
     # onto the reference slice's grid: slice-0 grid -> ref grid is maps[ref]^-1
     mats = np.stack(maps)
     to_ref = np.linalg.inv(np.vstack([mats[ref], [0, 0, 1]]))
@@ -520,10 +557,12 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
         aif = aif[..., 0]
     cov = coverage_mask(ref_maps, shape) if align else np.ones(shape, bool)
     reliable &= cov
+    mask = np.ones(shape, bool) if mask0 is None else onto_ref(mask0.astype(np.float32), cv2.INTER_NEAREST) > 0.5
     result = DepthResult(depth=depth.astype(np.float32), index=idx_r, subslice=sub_r.astype(np.float32),
                          reliability=rel.astype(np.float32), reliable=reliable,
-                         peak=onto_ref(state.best, cv2.INTER_LINEAR), sigma=np.ones(shape, np.float32),
-                         z=z.astype(np.float32), threshold_db=_PEAK_RATIO_DB)
+                         peak=onto_ref(state.best if batch is None else batch.peak, cv2.INTER_LINEAR),
+                         sigma=np.ones(shape, np.float32) if batch is None else onto_ref(batch.sigma, cv2.INTER_LINEAR),
+                         z=z.astype(np.float32), threshold_db=_PEAK_RATIO_DB if batch is None else batch.threshold_db)
     st = hio.Stack(Path(source) if source is not None else Path("."),
                    [hio.Slice(a.z_um, list(a.sources)) for a in arrived], int(shape[0]), int(shape[1]),
                    int(channels), np.dtype(dtype), kind="follow", z_from="stream")
@@ -534,15 +573,52 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
         shift = np.array([m @ c - c[:2] for m in ref_maps])
         alignment = Alignment(ref_maps, ref, cov, scale, shift, np.ones(P), align_model, pairs, [], 1.0)
     params = {
-        "mode": "stream", "focus": op.name, "window": int(window), "method": "pixel (streaming, 3-point)",
-        "aggregation": "edge", "interpolation": "gauss3P", "reliability": "peak-to-mean (dB)",
-        "threshold_db": _PEAK_RATIO_DB, "segment": False, "align": alignment is not None,
+        "mode": "stream", "focus": op.name, "window": int(window), "depth": depth_mode,
+        "method": "pixel (streaming, 3-point)" if batch is None else "pixel (streaming, batch estimator)",
+        "aggregation": "edge", "interpolation": "gauss3P" if batch is None else "gauss",
+        "reliability": "peak-to-mean (dB)" if batch is None else "Pertuz (dB)",
+        "threshold_db": result.threshold_db, "segment": batch is not None, "align": alignment is not None,
         "align_model": align_model if alignment is not None else None, "hdr": any(len(a.frames) > 1 for a in arrived),
         "tonemap": "local (streaming)", "reference_slice": int(ref),
     }
-    return Reconstruction(depth=result.depth, reliability=result.reliability, mask=np.ones(shape, bool),
+    return Reconstruction(depth=result.depth, reliability=result.reliability, mask=mask,
                           all_in_focus=aif.astype(np.float32), result=result, stack=st, params=params,
                           timings=timer.t, hdr=None, alignment=alignment)
+
+
+def _batch_depth(fmaps, images, maps, z, op_name: str, window: int, guide, hdr: bool):
+    """``reconstruct_stream(depth="batch")``: :func:`hdrsff.focus.depth.estimate_depth` with the pipeline's
+    settings on the kept focus maps (slice-0 grid) and focus images (each slice's own grid, registered by
+    ``maps``, slice-0 grid -> slice k, or None), and the specimen mask; index and sub-slice in arrival order."""
+    from .align import warp_slice
+    from .focus.depth import estimate_depth, operator_degree, repick_drift_for
+    from .segment import segment_specimen
+
+    p = len(fmaps)
+    order = np.arange(p)[::-1] if p > 1 and z[0] > z[-1] else np.arange(p)  # the estimator wants z increasing
+    vol = np.stack([fmaps[k] for k in order])
+    imgs = np.stack([images[k] for k in order])
+    shape = vol.shape[1:]
+    to_ref = None
+    if maps is not None:
+        mats = [maps[k] for k in order]
+
+        def to_ref(k, m):  # the halo test's window statistics onto the slice-0 grid, as the focus maps
+            return m if np.allclose(mats[k], np.eye(2, 3)) else \
+                warp_slice(m, mats[k], shape, interpolation=cv2.INTER_LINEAR, clip=False)
+
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(1, thread_name_prefix="hdrsff-segment") as ex:  # it reads the volume only
+        seg = ex.submit(segment_specimen, vol, window=window, support="border")
+        res = estimate_depth(vol, z[order], window=window, guide=guide, images=imgs, degree=operator_degree(op_name),
+                             images_to_ref=to_ref, repick_drift=repick_drift_for(op_name, hdr=hdr))
+        del imgs
+        mask = seg.result()
+    if order[0] != 0:  # back to the arrival order
+        res.index = (p - 1 - res.index).astype(np.int32)
+        res.subslice = (np.float32(p - 1) - res.subslice).astype(np.float32)
+    return res, mask
 
 
 STREAM_REGISTRATION_SIZE = 256
