@@ -64,14 +64,18 @@ def test_state_does_not_grow_with_the_number_of_slices():
     assert len(set(sizes)) == 1
 
 
-@pytest.fixture(scope="module")
-def acquisition(tmp_path_factory):
+def _simulated(tmp_path_factory, specimen, height, width, seed):
     from hdrsff.simulate.acquire import simulate, write_acquisition
 
-    root = tmp_path_factory.mktemp("stream")
-    acq = simulate("screw", height=192, width=256, seed=1)
+    root = tmp_path_factory.mktemp(specimen)
+    acq = simulate(specimen, height=height, width=width, seed=seed)
     write_acquisition(acq, root / "acq")
     return acq, root / "acq"
+
+
+@pytest.fixture(scope="module")
+def acquisition(tmp_path_factory):
+    return _simulated(tmp_path_factory, "screw", 192, 256, 1)
 
 
 def test_stream_is_as_accurate_as_the_batch_pipeline(acquisition):
@@ -287,12 +291,7 @@ def test_pool_stage_keeps_order_and_raises_errors():
 
 @pytest.fixture(scope="module")
 def letter_512(tmp_path_factory):
-    from hdrsff.simulate.acquire import simulate, write_acquisition
-
-    root = tmp_path_factory.mktemp("letter")
-    acq = simulate("letter", height=384, width=512, seed=0)
-    write_acquisition(acq, root / "acq")
-    return acq, root / "acq"
+    return _simulated(tmp_path_factory, "letter", 384, 512, 0)
 
 
 def test_stream_batch_depth_has_the_defaults_accuracy(letter_512):
