@@ -25,6 +25,14 @@ def pmap(fn, items, n_workers: int | None = None) -> list:
         return list(ex.map(fn, items))
 
 
+def row_blocks(h: int, min_rows: int = 128) -> list[slice]:
+    """Image rows ``0..h`` cut into up to :func:`workers` contiguous blocks of at least ``min_rows``
+    rows (one block when ``h`` is small): for per-pixel work spread over the threads."""
+    n = min(workers(), max(1, h // min_rows))
+    edges = [round(i * h / n) for i in range(n + 1)]
+    return [slice(edges[i], edges[i + 1]) for i in range(n)]
+
+
 def parallel(fn, items, n_workers: int | None = None) -> None:
     """``fn(item)`` for every item, on up to ``n_workers`` threads (default :func:`workers`)."""
     pmap(fn, items, n_workers)

@@ -118,11 +118,9 @@ def all_in_focus(images, volume, result: DepthResult, *, softness: float = 1.0, 
                     np.add(a, img * (wk[..., None] if img.ndim == 3 else wk), out=a)
                     np.add(ws, wk, out=ws)
 
-            from ._threads import parallel, workers
+            from ._threads import parallel, row_blocks
 
-            n = max(1, min(workers(), h // 64))
-            edges = np.linspace(0, h, n + 1).round().astype(int)
-            parallel(rows, [slice(int(edges[i]), int(edges[i + 1])) for i in range(n)])
+            parallel(rows, row_blocks(h, 64))
     elif method == "fstack":
         if volume is None:
             raise ValueError("method='fstack' needs the focus volume")

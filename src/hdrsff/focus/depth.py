@@ -320,18 +320,12 @@ def _weighted_ls(volume, index, pos, dzm, half, log: bool):
 def _by_rows(fn, h: int, min_rows: int = 128):
     """``fn(row_slice)`` -> tuple of (rows, W) arrays, evaluated on row blocks in threads and
     stacked back: for the per-pixel fits, whose NumPy arithmetic releases the GIL."""
-    from .._threads import workers
+    from .._threads import pmap, row_blocks
 
-    n = min(workers(), max(1, h // min_rows))
-    if n <= 1:
+    blocks = row_blocks(h, min_rows)
+    if len(blocks) <= 1:
         return fn(slice(0, h))
-    edges = np.linspace(0, h, n + 1).round().astype(int)
-    parts: list = [None] * n
-
-    def one(i):
-        parts[i] = fn(slice(int(edges[i]), int(edges[i + 1])))
-
-    parallel(one, range(n))
+    parts = pmap(fn, blocks)
     return tuple(np.concatenate([p[j] for p in parts], axis=0) for j in range(len(parts[0])))
 
 
