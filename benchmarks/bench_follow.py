@@ -1,7 +1,7 @@
 """Keeping up with the camera: ``hdrsff reconstruct --follow`` on an acquisition written at camera speed.
 
 Run: ``.venv/bin/python benchmarks/bench_follow.py [--fps 20] [--width 1024 --height 768] [--stream-depth batch]
-[--timeline]``.
+[--aggregation box] [--timeline]``.
 
 The metal screw (14 slices x 5 exposures) is simulated once; then a writer thread "acquires" it into a new folder
 at ``--fps`` frames per second (each frame's PNG copied, then, when a slice's bracket is complete, its manifest
@@ -30,6 +30,8 @@ def main() -> None:
     ap.add_argument("--height", type=int, default=768)
     ap.add_argument("--stream-depth", default="running", choices=("running", "batch"),
                     help="the --follow run's --stream-depth (batch: the defaults' depth estimator at the end)")
+    ap.add_argument("--aggregation", default="edge", choices=("edge", "box"),
+                    help="the --follow run's --aggregation (box: the operator's plain window, faster)")
     ap.add_argument("--timeline", action="store_true",
                     help="also print when each stage ran, slice by slice (benchmarks/trace_stream.py; the "
                          "process then exits through the interpreter's teardown, a little later)")
@@ -73,7 +75,8 @@ def main() -> None:
         log = tmp / "timeline.txt"
         runner = [str(Path(__file__).with_name("trace_stream.py")), str(log)] if args.timeline else ["-m", "hdrsff"]
         cmd = [sys.executable, *runner, "reconstruct", str(live / "manifest.csv"), "--out", str(tmp / "out"),
-               "--follow", "--slices", str(len(by_z)), "--stream-depth", args.stream_depth, "-q"]
+               "--follow", "--slices", str(len(by_z)), "--stream-depth", args.stream_depth,
+               "--aggregation", args.aggregation, "-q"]
         t_start = time.perf_counter()
         cam = threading.Thread(target=camera)
         cam.start()
@@ -93,6 +96,7 @@ def main() -> None:
         print(f"--follow   : finished {t_end - t_start:.2f} s after the first frame, "
               f"latency after the last frame {t_end - done['last_frame']:.2f} s "
               f"(depth.tiff written {depth_at:.2f} s after it); --stream-depth {args.stream_depth}, "
+              f"--aggregation {args.aggregation}, "
               f"depth RMSE {err:.3f} z-steps")
         if args.timeline:
             from trace_stream import table

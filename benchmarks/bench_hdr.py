@@ -1,6 +1,7 @@
 """HDR reconstruction speed: ``hdrsff reconstruct`` against the OpenCV-only HDR pipeline.
 
-Run: ``.venv/bin/python benchmarks/bench_hdr.py [--repeat 3] [--big]`` (``make bench`` runs it).
+Run: ``.venv/bin/python benchmarks/bench_hdr.py [--repeat 3] [--big] [--variant "--stream --aggregation box"]``
+(``make bench`` runs it).
 
 A 1024 x 768 stack of 14 slices x 5 exposures (70 frames, the paper's camera at 20 frames/s
 takes 3.5 s to record it) is simulated (the metal screw) and written as PNG files plus a
@@ -14,6 +15,8 @@ same files:
 Prints the median wall time of each and their ratio, frames per second, peak memory (max RSS
 of the process), the depth RMSE of both against the truth, and hdrsff's time per stage.
 ``--big`` adds a 30-slice 2-megapixel stack (1632 x 1224) to show how time grows with size.
+``--variant "OPTIONS"`` (repeatable) times ``hdrsff reconstruct`` with those options as well, in
+the same alternation.
 """
 from __future__ import annotations
 
@@ -71,7 +74,7 @@ def timed(cmd) -> tuple[float, float]:
     return float(secs), float(rss_kb) / 1024.0
 
 
-def bench(width, height, slices, repeat, tmp: Path, label: str):
+def bench(width, height, slices, repeat, tmp: Path, label: str, variants=()):
     from hdrsff.simulate import simulate, write_acquisition
 
     t0 = time.perf_counter()
@@ -87,6 +90,12 @@ def bench(width, height, slices, repeat, tmp: Path, label: str):
     peer = [sys.executable, "-c", PEER.format(here=str(HERE), man=str(man), folder=str(folder),
                                                 out=str(tmp / f"{label}-peer.npy"))]
     t_o, t_p, m_o, m_p, t_s, m_s = [], [], [], [], [], []
+    import shlex
+
+    var_cmds = [ours[:-3] + ["--out", str(tmp / f"{label}-v{i}"), "-q", *shlex.split(v)]
+                for i, v in enumerate(variants)]
+    t_v = [[] for _ in variants]
+    m_v = [[] for _ in variants]
     for _ in range(repeat):
         s, m = timed(ours)
         t_o.append(s)
@@ -97,6 +106,10 @@ def bench(width, height, slices, repeat, tmp: Path, label: str):
         s, m = timed(ours_stream)
         t_s.append(s)
         m_s.append(m)
+        for i, cmd in enumerate(var_cmds):
+            s, m = timed(cmd)
+            t_v[i].append(s)
+            m_v[i].append(m)
     d_o = tifffile.imread(tmp / f"{label}-ours" / "depth.tiff")
     d_p = np.load(tmp / f"{label}-peer.npy")
     dz = float(np.mean(np.diff(acq.z_um)))
@@ -107,6 +120,11 @@ def bench(width, height, slices, repeat, tmp: Path, label: str):
           f"RMSE {rm(d_o):.3f} z-steps")
     print(f"  ... --stream     : {ms:6.2f} s  {frames / ms:6.1f} frames/s  peak {max(m_s):6.0f} MB  "
           f"RMSE {rm(d_s):.3f} z-steps")
+    for i, v in enumerate(variants):
+        mv = statistics.median(t_v[i])
+        d_v = tifffile.imread(tmp / f"{label}-v{i}" / "depth.tiff")
+        print(f"  ... {v}: {mv:6.2f} s  {frames / mv:6.1f} frames/s  peak {max(m_v[i]):6.0f} MB  "
+              f"RMSE {rm(d_v):.3f} z-steps  ratio {mv / statistics.median(t_p):.2f}")
     print(f"OpenCV-only peer   : {mp:6.2f} s  {frames / mp:6.1f} frames/s  peak {max(m_p):6.0f} MB  "
           f"RMSE {rm(d_p):.3f} z-steps")
     print(f"ratio hdrsff/peer  : {mo / mp:6.2f}  (--stream {ms / mp:.2f}; median of {repeat} alternated runs)")
@@ -124,6 +142,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--big", action="store_true", help="also a 30-slice 2-megapixel stack")
+    ap.add_argument("--variant", action="append", default=[], metavar="OPTIONS",
+                    help="also time hdrsff reconstruct with these options (repeatable)")
     args = ap.parse_args()
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from _bytecode import bytecompile
@@ -131,9 +151,9 @@ def main():
     bytecompile()  # hdrsff timed as installed: its modules' bytecode written (benchmarks/_bytecode.py)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        runs = [bench(1024, 768, 14, args.repeat, tmp, "70-frame")]
+        runs = [bench(1024, 768, 14, args.repeat, tmp, "70-frame", args.variant)]
         if args.big:
-            runs.append(bench(1632, 1224, 30, max(1, args.repeat - 1), tmp, "2MP-30-slice"))
+            runs.append(bench(1632, 1224, 30, max(1, args.repeat - 1), tmp, "2MP-30-slice", args.variant))
             (t1, n1), (t2, n2) = runs
             print(f"\ntime per megavoxel: {1e6 * t1 / n1:.3f} s vs {1e6 * t2 / n2:.3f} s "
                   f"(x{n2 / n1:.1f} voxels took x{t2 / t1:.1f} time)")

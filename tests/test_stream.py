@@ -64,11 +64,27 @@ def test_state_does_not_grow_with_the_number_of_slices():
     assert len(set(sizes)) == 1
 
 
-def _simulated(tmp_path_factory, specimen, height, width, seed):
+def test_running_state_parabola_and_none():
+    vol, _ = _gauss_volume(seed=3)
+    sd = StreamingDepth()
+    for f in vol:
+        sd.push(f)
+    idx = vol.argmax(0)
+    inner = (idx > 0) & (idx < len(vol) - 1)
+    sub, _, _ = sd.result("parabola")
+    want = interpolate_peak(vol, idx, "parabola", support=1)[0]
+    np.testing.assert_allclose(sub[inner], want[inner], atol=2e-4)
+    assert np.abs(sub - idx).max() <= 0.5 + 1e-6  # the vertex of a concave three-point parabola
+    np.testing.assert_array_equal(sd.result("none")[0], idx.astype(np.float32))
+    with pytest.raises(ValueError, match="interpolation"):
+        sd.result("spline")
+
+
+def _simulated(tmp_path_factory, specimen, height, width, seed, mode="bracket"):
     from hdrsff.simulate.acquire import simulate, write_acquisition
 
     root = tmp_path_factory.mktemp(specimen)
-    acq = simulate(specimen, height=height, width=width, seed=seed)
+    acq = simulate(specimen, height=height, width=width, seed=seed, mode=mode)
     write_acquisition(acq, root / "acq")
     return acq, root / "acq"
 
@@ -344,3 +360,83 @@ def test_cli_stream_depth_batch(acquisition, tmp_path):
                           str(tmp_path / "b"), "--stream", "--stream-depth", "fast", "-q"], capture_output=True, text=True)
     assert bad.returncode != 0 and "--stream-depth" in bad.stderr and "Traceback" not in bad.stderr
     assert not (tmp_path / "b").exists()  # refused before any work
+
+
+@pytest.fixture(scope="module")
+def plain_stack(tmp_path_factory):
+    acq, folder = _simulated(tmp_path_factory, "chip", 96, 128, 2, mode="auto")
+    return acq, hio.load_stack(folder / "manifest.csv")
+
+
+def test_stream_box_aggregation_is_the_operator_in_its_window(plain_stack):
+    """``aggregation="box"``: each slice's focus map is the operator as defined in its window, the
+    pipeline's ``aggregation="box"`` volume; the running state's argmax and peak-to-mean
+    reliability are those of that volume."""
+    from hdrsff.focus import focus_volume
+
+    _, st = plain_stack
+    grey = np.stack([hio.to_gray(hio.read_image(s.frames[0].source)) for s in st.slices])
+    vol = focus_volume(grey, "SML", 9)
+    got = reconstruct_stream(stack_slices(st), aggregation="box", align=False, interpolation="none")
+    np.testing.assert_array_equal(got.result.index, vol.argmax(0))
+    np.testing.assert_allclose(got.result.peak, vol.max(0), rtol=1e-5)
+    want_r = 20 * np.log10(vol.max(0) / vol.astype(np.float64).mean(0))
+    np.testing.assert_allclose(got.reliability, np.maximum(want_r, 0), atol=1e-3)
+    assert got.params["aggregation"] == "box"
+    edge = reconstruct_stream(stack_slices(st), align=False, interpolation="none")
+    assert (edge.result.index != got.result.index).any()  # the default is the edge-aware aggregation
+
+
+def test_stream_threshold_and_median(plain_stack):
+    """The running state refills the pixels below ``threshold_db`` (peak-to-mean, dB), and ``median``
+    is the median filter of the final depth map."""
+    from hdrsff.focus.depth import _median
+
+    _, st = plain_stack
+    base = reconstruct_stream(stack_slices(st), align=False)
+    strict = reconstruct_stream(stack_slices(st), align=False, threshold_db=8.0)
+    rel = base.reliability
+    assert base.result.threshold_db == 3.0 and strict.result.threshold_db == 8.0
+    np.testing.assert_array_equal(strict.result.reliable, base.result.reliable & (rel >= 8.0))
+    assert strict.result.reliable.sum() < base.result.reliable.sum()
+    med = reconstruct_stream(stack_slices(st), align=False, median=5)
+    np.testing.assert_allclose(med.depth, _median(base.depth, 5), atol=1e-5)
+    assert med.params["median"] == 5
+
+
+def test_stream_batch_takes_the_estimator_settings(plain_stack):
+    _, st = plain_stack
+    got = reconstruct_stream(stack_slices(st), align=False, depth="batch", threshold_db=12.0, segment=False,
+                             interpolation="none")
+    assert got.result.threshold_db == 12.0 and got.mask.all() and not got.params["segment"]
+    np.testing.assert_array_equal(got.result.subslice, got.result.index.astype(np.float32))
+
+
+def test_stream_calibrates_with_the_response_method(acquisition):
+    from hdrsff.response import calibrate
+
+    _, folder = acquisition
+    st = hio.load_stack(folder / "manifest.csv")
+    first = st.slices[0]
+    br = np.stack([hio.read_image(f.source) for f in first.frames])
+    given = reconstruct_stream(stack_slices(st), align=False,
+                               response=calibrate([br], [[f.exposure_s for f in first.frames]], "robertson"))
+    named = reconstruct_stream(stack_slices(st), align=False, response_method="robertson")
+    debevec = reconstruct_stream(stack_slices(st), align=False)
+    np.testing.assert_array_equal(named.depth, given.depth)
+    assert (named.depth != debevec.depth).any()
+    assert named.params["response_method"] == "robertson" and given.params["response_method"] is None
+
+
+def test_cli_stream_refuses_the_options_it_does_not_have(acquisition, tmp_path):
+    import subprocess
+    import sys
+
+    _, folder = acquisition
+    for extra in (["--tonemap", "drago"], ["--method", "quadtree"], ["--save-radiance"], ["--grabcut"],
+                  ["--align-still-px", "0.5"], ["--save-tonemapped"]):
+        r = subprocess.run([sys.executable, "-m", "hdrsff", "reconstruct", str(folder / "manifest.csv"), "--out",
+                            str(tmp_path / "o"), "--stream", "-q", *extra], capture_output=True, text=True)
+        assert r.returncode != 0 and extra[0] in r.stderr and "--stream" in r.stderr, (extra, r.stderr)
+        assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
+        assert not (tmp_path / "o").exists()

@@ -61,7 +61,7 @@ def reconstruct(
     no_report: bool = typer.Option(False, "--no-report", help="Do not write report.html."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
     follow: bool = typer.Option(False, "--follow", help="Process the slices as they are written (a growing manifest, or a folder with --z-step) and finish when --slices have arrived or nothing new came for --follow-timeout s. Implies --stream."),
-    stream: bool = typer.Option(False, "--stream", help="Streaming reconstruction: every slice processed once as it is read, memory independent of the number of slices (3-point peak fit, no segmentation; see --stream-depth)."),
+    stream: bool = typer.Option(False, "--stream", help="Streaming reconstruction: every slice processed once as it is read, memory independent of the number of slices (3-point peak fit, no segmentation; see --stream-depth). It takes --aggregation, --interp, --median, --threshold-db and --response-method, and refuses the options it does not have (--method quadtree, --tonemap other than local, --grabcut, --align-still-px, --save-radiance, --save-tonemapped)."),
     stream_depth: str = typer.Option("running", "--stream-depth", help="--stream/--follow: running (per-pixel running state, memory independent of the number of slices) | batch (the focus maps kept, then the batch depth estimator and segmentation: about the defaults' accuracy, ~1 s more after the last slice, memory growing with the slices)."),
     slices: Optional[int] = typer.Option(None, "--slices", help="--follow: number of slices to expect."),
     follow_timeout: float = typer.Option(10.0, "--follow-timeout", help="--follow: seconds without a new image that end the stack."),
@@ -86,6 +86,8 @@ def reconstruct(
             bar.update(task, description=stage, completed=done, total=total)
 
         if follow or stream:
+            _check_stream_options(method=method, tonemap=tonemap, grabcut=grabcut, align_still_px=align_still_px,
+                                  save_radiance=save_radiance, save_tonemapped=save_tonemapped)
             from . import io as hio
             from . import stream as streaming
             from .response import Response
@@ -101,7 +103,10 @@ def reconstruct(
                 src = streaming.stack_slices(hio.load_stack(stack, z_step=z_step, **kw))
             rec = streaming.reconstruct_stream(src, focus=focus, window=window, response=resp, align=align,
                                                align_model=align_model, progress=progress, source=stack,
-                                               depth=stream_depth)
+                                               depth=stream_depth, aggregation=aggregation,
+                                               interpolation=interpolation, median=median,
+                                               threshold_db=threshold_db, segment=segment,
+                                               response_method=response_method)
         else:
             rec = pipeline.reconstruct(
                 stack, focus=focus, window=window, method=method, aggregation=aggregation,
@@ -125,6 +130,19 @@ def reconstruct(
             f"depth {s['depth_um']['min']:.2f} .. {s['depth_um']['max']:.2f} µm, "
             f"{100 * s['reliable_fraction']:.1f} % reliable; wrote {len(paths)} files to {out_dir}"
         )
+
+
+def _check_stream_options(*, method, tonemap, grabcut, align_still_px, save_radiance, save_tonemapped) -> None:
+    """--stream / --follow: refuse the options the streaming reconstruction does not have (rather than
+    ignore them): each slice is tone-mapped by the streaming FS-LTMO and dropped once measured."""
+    given = [(method != "pixel", f"--method {method}"), (tonemap != "local", f"--tonemap {tonemap}"),
+             (grabcut, "--grabcut"), (align_still_px is not None, "--align-still-px"),
+             (save_radiance, "--save-radiance"), (save_tonemapped, "--save-tonemapped")]
+    bad = [text for on, text in given if on]
+    if bad:
+        raise HdrsffError(f"{', '.join(bad)}: not available with --stream/--follow (the streaming reconstruction "
+                          f"tone-maps with FS-LTMO, fits the peak per pixel and keeps no slice); "
+                          f"run without --stream for {'it' if len(bad) == 1 else 'them'}")
 
 
 def _preload(*, report: bool, mesh: bool) -> None:

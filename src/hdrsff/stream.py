@@ -86,23 +86,34 @@ class StreamingDepth:
         self.n += 1
         return new
 
-    def result(self):
-        """``(subslice, reliability_db, index)`` after the last slice (float32, float32, int32)."""
+    def result(self, interpolation: str = "gauss"):
+        """``(subslice, reliability_db, index)`` after the last slice (float32, float32, int32).
+
+        ``interpolation``: ``"gauss"`` (the three-point Gaussian fit, the parabola through
+        ``ln F``), ``"parabola"`` (the three-point parabola through ``F``, as
+        :func:`hdrsff.focus.depth.interpolate_peak`'s ``"parabola"`` with ``support=1``) or
+        ``"none"`` (the slice of the maximum).
+        """
+        if interpolation not in INTERPOLATIONS:
+            raise ValueError(f"interpolation must be one of {', '.join(INTERPOLATIONS)}, not {interpolation!r}")
         if self.n == 0:
             raise ValueError("no slice pushed")
         p = self.n
         z = np.asarray(self.z, np.float64)
         idx = self.index
         sub = idx.astype(np.float32)
-        if p >= 3:
-            inner = (idx > 0) & (idx < p - 1) & (self.before > 0) & (self.after > 0) & (self.best > 0)
+        if p >= 3 and interpolation != "none":
+            inner = (idx > 0) & (idx < p - 1) & np.isfinite(self.before) & np.isfinite(self.after)
+            if interpolation == "gauss":
+                inner &= (self.before > 0) & (self.after > 0) & (self.best > 0)
             i = np.clip(idx, 1, p - 2)
             pos = np.abs(z - z[0]).astype(np.float32)  # increasing for a monotone stack either way
             xm, x0, xp = pos[i - 1], pos[i], pos[i + 1]
+            value = np.log if interpolation == "gauss" else np.asarray
             with np.errstate(divide="ignore", invalid="ignore"):
-                lm = np.log(np.where(inner, self.before, 1)).astype(np.float32)
-                l0 = np.log(np.where(inner, self.best, 1)).astype(np.float32)
-                lp = np.log(np.where(inner, self.after, 1)).astype(np.float32)
+                lm = value(np.where(inner, self.before, 1)).astype(np.float32)
+                l0 = value(np.where(inner, self.best, 1)).astype(np.float32)
+                lp = value(np.where(inner, self.after, 1)).astype(np.float32)
                 h1, h3 = x0 - xm, xp - x0
                 d1, d3 = (lm - l0) / h1, (lp - l0) / h3
                 c = (d1 + d3) / (h1 + h3)
@@ -118,6 +129,10 @@ class StreamingDepth:
             r = 20.0 * np.log10(self.best / mean)
         r = np.where(np.isfinite(r) & (mean > 0), np.maximum(r, 0), 0).astype(np.float32)
         return sub, r, idx.copy()
+
+
+INTERPOLATIONS = ("gauss", "parabola", "none")
+"""Peak interpolations of the running state (:meth:`StreamingDepth.result`)."""
 
 
 @dataclass
@@ -271,7 +286,9 @@ def _follow_groups(src: Path, *, z_step, bracket, pattern):
 
 def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9, response=None,
                        align: bool = True, align_model: str = "similarity", progress=None, source=None,
-                       depth: str = "running"):
+                       depth: str = "running", aggregation: str = "edge", interpolation: str = "gauss",
+                       median: int = 0, threshold_db: float | None = None, segment: bool = True,
+                       response_method: str = "debevec"):
     """Depth, reliability and the all-in-focus image from slices that arrive one at a time.
 
     Parameters
@@ -281,8 +298,26 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
     focus, window :
         Focus operator (a per-pixel measure of :data:`hdrsff.focus.depth.POINT_OPERATORS`, or any
         operator, which is then evaluated with its own 3 x 3 support) and aggregation window.
+    aggregation : {"edge", "box"}
+        ``"edge"``: the edge-aware aggregation of the pipeline's default
+        (:func:`hdrsff.focus.depth.aggregate_slice`); ``"box"``: the operator as defined, in its
+        ``window`` box (:func:`hdrsff.focus.focus_volume` of each slice, as the pipeline's
+        ``aggregation="box"``).
+    interpolation : {"gauss", "parabola", "none"}
+        Sub-slice peak interpolation: the running state's three-point fits
+        (:meth:`StreamingDepth.result`), or ``estimate_depth``'s with ``depth="batch"``.
+    median : int
+        Side of a median filter on the final depth map (0 = none).
+    threshold_db : float, optional
+        Reliability threshold (dB) below which a pixel is refilled from its neighbours: of the
+        peak-to-mean ratio for ``depth="running"`` (default :data:`_PEAK_RATIO_DB`), of Pertuz's
+        reliability for ``depth="batch"`` (default: ``estimate_depth``'s adaptive threshold).
+    segment : bool
+        ``depth="batch"``: segment the specimen (otherwise, and in the running state, the mask is
+        every pixel).
     response : hdrsff.response.Response, optional
-        Camera response for 8-bit brackets; default calibrated on the first slice's bracket.
+        Camera response for 8-bit brackets; default calibrated on the first slice's bracket by
+        ``response_method`` (:func:`hdrsff.response.calibrate`).
     align : bool
         Register every slice to the previous one (``align_model``) and compose.
     progress : callable(stage, done, total), optional
@@ -320,7 +355,8 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
                               fill_unreliable, index_to_z)
     from ._threads import workers
     from .merge import merge_bracket
-    from .pipeline import Reconstruction, _Timer
+    from .pipeline import AGGREGATIONS, Reconstruction, _Timer
+    from .response import METHODS as RESPONSE_METHODS
     from .response import calibrate
     from .tonemap.local import StreamingLocal
 
@@ -336,6 +372,17 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
         raise HdrsffError(f"--window must be a positive odd number of pixels, got {window}")
     if depth not in ("running", "batch"):
         raise HdrsffError(f"--stream-depth must be 'running' or 'batch', not {depth!r}")
+    if aggregation not in AGGREGATIONS:
+        raise HdrsffError(f"unknown aggregation {aggregation!r}; choose one of {', '.join(AGGREGATIONS)}")
+    if interpolation not in INTERPOLATIONS:
+        raise HdrsffError(f"unknown interpolation {interpolation!r}; choose one of {', '.join(INTERPOLATIONS)}")
+    if int(median) != median or median < 0:
+        raise HdrsffError(f"--median must be a whole number >= 0, got {median}")
+    if threshold_db is not None and not np.isfinite(threshold_db):
+        raise HdrsffError(f"--threshold-db must be a number of dB, got {threshold_db}")
+    if str(response_method).lower() not in RESPONSE_METHODS:
+        raise HdrsffError(f"unknown response method {response_method!r}; choose one of {', '.join(RESPONSE_METHODS)}")
+    box = aggregation == "box"
     depth_mode = depth  # (``depth`` is the depth map below)
     keep = depth_mode == "batch"
     kept_maps: list = []  # depth="batch": the focus maps (slice-0 grid) and focus images (own grid)
@@ -364,8 +411,11 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
         while the consumer folds the last ones into the running state)."""
         k, sl, m_k, info, display, focus_img = item
         with timer("focus"):
-            f = focus_volume(focus_img[None], op.name, pw)[0]
-            f = aggregate_slice(f, focus_img, r, inv) if r > 0 else f
+            if box:  # the operator as defined, in its window (the pipeline's aggregation="box")
+                f = focus_volume(focus_img[None], op.name, window)[0]
+            else:
+                f = focus_volume(focus_img[None], op.name, pw)[0]
+                f = aggregate_slice(f, focus_img, r, inv) if r > 0 else f
             # the halo test's window statistics, own grid (depth="batch": the batch estimator's)
             hm, hs = (None, None) if keep else halo_state.statistics(focus_img)
         if align and k > 0:
@@ -431,7 +481,7 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
                     br = np.stack(frames)
                     if k == 0 and resp_box[0] is None and not geom["linear16"]:
                         try:
-                            resp_box[0] = calibrate([br], [sl.exposures_s])
+                            resp_box[0] = calibrate([br], [sl.exposures_s], response_method)
                         except ValueError as e:
                             raise HdrsffError(f"{sl.sources[0].source}: camera response calibration "
                                               f"failed: {e}") from None
@@ -507,7 +557,6 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
             kept_images.append(img)
         n += 1
         progress("streaming", n, n)
-    response = resp_box[0]
     if n == 0:
         raise HdrsffError(f"{source}: no slice arrived")
     P = n
@@ -517,7 +566,7 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
     if P > 1 and not order_ok:
         raise HdrsffError(f"{source}: streaming needs the slices in increasing (or decreasing) z order")
     with timer("depth"):
-        sub, rel, idx = state.result()
+        sub, rel, idx = state.result("gauss" if keep else interpolation)
         # all-in-focus: the display at the peak, blended with its neighbour towards the sub-slice peak
         t = (sub - idx.astype(np.float32))[..., None]
         aif = np.where(t >= 0, disp_best * (1 - t) + disp_after * t, disp_best * (1 + t) - disp_before * t)
@@ -527,16 +576,18 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
         if keep:  # the batch estimator on the kept slices (slice-0 grid)
             hdr = any(len(a.frames) > 1 for a in arrived)
             batch, mask0 = _batch_depth(kept_maps, kept_images, maps if align else None, z, op.name, window, guide,
-                                        hdr)
+                                        hdr, interpolation=interpolation, median=int(median),
+                                        threshold_db=threshold_db, segment=segment)
             kept_maps.clear()
             kept_images.clear()
             depth0, rel, reliable, sub, idx = batch.depth, batch.reliability, batch.reliable, batch.subslice, batch.index
         else:
-            reliable = rel >= np.float32(_PEAK_RATIO_DB)
+            thr = _PEAK_RATIO_DB if threshold_db is None else float(threshold_db)
+            reliable = rel >= np.float32(thr)
             if P >= 3:  # peaks that are a brighter neighbour's defocused edge (hdrsff.focus.depth.halo)
                 reliable &= ~halo_state.result()
             depth0 = index_to_z(sub, z)  # the fractional index runs along the arrival order
-            depth0 = fill_unreliable(depth0, reliable, guide)
+            depth0 = fill_unreliable(depth0, reliable, guide, median=int(median))
     # onto the reference slice's grid: slice-0 grid -> ref grid is maps[ref]^-1
     mats = np.stack(maps)
     to_ref = np.linalg.inv(np.vstack([mats[ref], [0, 0, 1]]))
@@ -562,7 +613,7 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
                          reliability=rel.astype(np.float32), reliable=reliable,
                          peak=onto_ref(state.best if batch is None else batch.peak, cv2.INTER_LINEAR),
                          sigma=np.ones(shape, np.float32) if batch is None else onto_ref(batch.sigma, cv2.INTER_LINEAR),
-                         z=z.astype(np.float32), threshold_db=_PEAK_RATIO_DB if batch is None else batch.threshold_db)
+                         z=z.astype(np.float32), threshold_db=thr if batch is None else batch.threshold_db)
     st = hio.Stack(Path(source) if source is not None else Path("."),
                    [hio.Slice(a.z_um, list(a.sources)) for a in arrived], int(shape[0]), int(shape[1]),
                    int(channels), np.dtype(dtype), kind="follow", z_from="stream")
@@ -575,9 +626,13 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
     params = {
         "mode": "stream", "focus": op.name, "window": int(window), "depth": depth_mode,
         "method": "pixel (streaming, 3-point)" if batch is None else "pixel (streaming, batch estimator)",
-        "aggregation": "edge", "interpolation": "gauss3P" if batch is None else "gauss",
-        "reliability": "peak-to-mean (dB)" if batch is None else "Pertuz (dB)",
-        "threshold_db": result.threshold_db, "segment": batch is not None, "align": alignment is not None,
+        "aggregation": aggregation,
+        "interpolation": ({"gauss": "gauss3P", "parabola": "parabola3P", "none": "none"}[interpolation]
+                          if batch is None else interpolation),
+        "median": int(median), "reliability": "peak-to-mean (dB)" if batch is None else "Pertuz (dB)",
+        "threshold_db": result.threshold_db, "segment": batch is not None and bool(segment),
+        "response_method": None if response is not None else str(response_method).lower(),
+        "align": alignment is not None,
         "align_model": align_model if alignment is not None else None, "hdr": any(len(a.frames) > 1 for a in arrived),
         "tonemap": "local (streaming)", "reference_slice": int(ref),
     }
@@ -586,10 +641,12 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
                           timings=timer.t, hdr=None, alignment=alignment)
 
 
-def _batch_depth(fmaps, images, maps, z, op_name: str, window: int, guide, hdr: bool):
+def _batch_depth(fmaps, images, maps, z, op_name: str, window: int, guide, hdr: bool, *, interpolation="gauss",
+                 median=0, threshold_db=None, segment=True):
     """``reconstruct_stream(depth="batch")``: :func:`hdrsff.focus.depth.estimate_depth` with the pipeline's
     settings on the kept focus maps (slice-0 grid) and focus images (each slice's own grid, registered by
-    ``maps``, slice-0 grid -> slice k, or None), and the specimen mask; index and sub-slice in arrival order."""
+    ``maps``, slice-0 grid -> slice k, or None), and the specimen mask (None without ``segment``); index and
+    sub-slice in arrival order."""
     from .align import warp_slice
     from .focus.depth import estimate_depth, operator_degree, repick_drift_for
     from .segment import segment_specimen
@@ -610,11 +667,13 @@ def _batch_depth(fmaps, images, maps, z, op_name: str, window: int, guide, hdr: 
     from concurrent.futures import ThreadPoolExecutor
 
     with ThreadPoolExecutor(1, thread_name_prefix="hdrsff-segment") as ex:  # it reads the volume only
-        seg = ex.submit(segment_specimen, vol, window=window, support="border")
+        seg = ex.submit(segment_specimen, vol, window=window, support="border") if segment else None
+        kw = {} if threshold_db is None else {"threshold_db": float(threshold_db)}
         res = estimate_depth(vol, z[order], window=window, guide=guide, images=imgs, degree=operator_degree(op_name),
-                             images_to_ref=to_ref, repick_drift=repick_drift_for(op_name, hdr=hdr))
+                             images_to_ref=to_ref, repick_drift=repick_drift_for(op_name, hdr=hdr),
+                             interpolation=interpolation, median=median, **kw)
         del imgs
-        mask = seg.result()
+        mask = seg.result() if seg is not None else None
     if order[0] != 0:  # back to the arrival order
         res.index = (p - 1 - res.index).astype(np.int32)
         res.subslice = (np.float32(p - 1) - res.subslice).astype(np.float32)
