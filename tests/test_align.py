@@ -508,3 +508,21 @@ if __name__ == "__main__":  # python tests/test_align.py : figures of the report
     write_pcb_figure()
     print(f"wrote {FIGURE} ({FIGURE.stat().st_size / 1024:.0f} kB)")
     sys.exit(0)
+
+
+def test_phase_shift_is_on_a_fixed_grid_and_accurate():
+    """The phase-correlation shift that starts the Gauss-Newton fit is rounded to
+    ``_PHASE_QUANTUM`` px (OpenCV's last bits vary from process to process; the rounding makes
+    the registration, and the stream's outputs, the same bytes run to run) and still measures a
+    known translation to 0.15 px (its 5 x 5 centroid's precision)."""
+    rng = np.random.default_rng(4)
+    tex = cv2.GaussianBlur(rng.random((260, 330)).astype(np.float32), (0, 0), 1.5)
+    a = tex[20:212, 30:286]
+    for dx, dy in ((3.0, -2.0), (-7.25, 4.5), (0.4, 0.0)):
+        m = np.float32([[1, 0, dx], [0, 1, dy]])
+        b = cv2.warpAffine(tex, m, (330, 260), flags=cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP)[20:212, 30:286]
+        d, resp = al._phase_shift(a, b)
+        q = al._PHASE_QUANTUM
+        assert np.all(d / q == np.round(d / q)) and resp / q == round(resp / q)
+        # b(x) = a(x + (dx, dy)), so moving(x + d) ~ template(x) for d = -(dx, dy)
+        np.testing.assert_allclose(d, [-dx, -dy], atol=0.15)

@@ -132,6 +132,7 @@ MODELS = ("translation", "euclidean", "scale", "similarity", "affine")
 _MAX_SCALE_STEP = 0.1  # a pair whose scale differs from 1 by more than 10 % is implausible
 _MAX_SHEAR = 0.1  # nor one whose linear part is that far from a similarity
 _MAX_ROTATION = 0.05  # rad; a focal stack does not rotate between slices by more
+_PHASE_QUANTUM = 2.0 ** -16  # px: the phase-correlation shift is rounded to this (_phase_shift)
 _MIN_PHASE_RESPONSE = 0.02  # below this the phase-correlation peak is not trusted (cv2.phaseCorrelate's response)
 
 class AlignmentWarning(UserWarning):
@@ -733,8 +734,12 @@ def _phase_shift(template: np.ndarray, moving: np.ndarray):
     if not (np.abs(ga).max() > 0 and np.abs(gb).max() > 0):
         return np.zeros(2), 0.0  # an image without structure: no shift can be measured
     (dx, dy), response = cv2.phaseCorrelate(gb.astype(np.float64), ga.astype(np.float64), win.astype(np.float64))
-    # phaseCorrelate(src1, src2) returns the shift of src2 relative to src1: template(x) = moving(x + d)
-    return np.array([-float(dx), -float(dy)]), float(response)
+    # phaseCorrelate(src1, src2) returns the shift of src2 relative to src1: template(x) = moving(x + d).
+    # Rounded to 2^-16 px: OpenCV's result varies in its last bits from process to process (~1e-14 px, seen
+    # in the stream), and the Gauss-Newton fit carried that on into the maps and, through the fixed-point
+    # warps, into 0.3 % of the depth map's pixels (1e-4 um); the estimate itself is good to ~0.1 px.
+    q = float(_PHASE_QUANTUM)
+    return np.array([-round(dx / q) * q, -round(dy / q) * q]), round(float(response) / q) * q
 
 
 # ----------------------------------------------------------------------------------------------
