@@ -512,7 +512,7 @@ if __name__ == "__main__":  # python tests/test_align.py : figures of the report
 
 def test_phase_shift_is_on_a_fixed_grid_and_accurate():
     """The phase-correlation shift that starts the Gauss-Newton fit is rounded to
-    ``_PHASE_QUANTUM`` px (OpenCV's last bits vary from process to process; the rounding makes
+    ``_PHASE_QUANTUM`` px (its last bits varied from process to process; the rounding makes
     the registration, and the stream's outputs, the same bytes run to run) and still measures a
     known translation to 0.15 px (its 5 x 5 centroid's precision)."""
     rng = np.random.default_rng(4)
