@@ -735,9 +735,10 @@ def _phase_shift(template: np.ndarray, moving: np.ndarray):
         return np.zeros(2), 0.0  # an image without structure: no shift can be measured
     (dx, dy), response = cv2.phaseCorrelate(gb.astype(np.float64), ga.astype(np.float64), win.astype(np.float64))
     # phaseCorrelate(src1, src2) returns the shift of src2 relative to src1: template(x) = moving(x + d).
-    # Rounded to 2^-16 px: this result varied in its last bits from process to process on the same inputs
-    # (~1e-14 px, seen in the stream's threads; its cause not found), and the Gauss-Newton fit carried that on into the maps and, through the fixed-point
-    # warps, into 0.3 % of the depth map's pixels (1e-4 um); the estimate itself is good to ~0.1 px.
+    # Rounded to 2^-16 px: this result varied in its last bits from process to process on the same
+    # inputs (~1e-14 px, seen in the stream's threads; the cause was not found), and the Gauss-Newton
+    # fit carried that on into the maps and, through the fixed-point warps, into 0.3 % of the depth
+    # map's pixels (1e-4 um); the estimate itself is good to ~0.1 px.
     q = float(_PHASE_QUANTUM)
     return np.array([-round(dx / q) * q, -round(dy / q) * q]), round(float(response) / q) * q
 
