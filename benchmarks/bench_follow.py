@@ -28,7 +28,7 @@ def main() -> None:
     ap.add_argument("--fps", type=float, default=20.0)
     ap.add_argument("--width", type=int, default=1024)
     ap.add_argument("--height", type=int, default=768)
-    ap.add_argument("--stream-depth", default="running", choices=("running", "batch"),
+    ap.add_argument("--stream-depth", default="running", choices=("running", "fast", "batch"),
                     help="the --follow run's --stream-depth (batch: the defaults' depth estimator at the end)")
     ap.add_argument("--aggregation", default="edge", choices=("edge", "box"),
                     help="the --follow run's --aggregation (box: the operator's plain window, faster)")

@@ -60,8 +60,61 @@ def test_state_does_not_grow_with_the_number_of_slices():
     sizes = []
     for k in range(30):
         sd.push(np.random.default_rng(k).random((16, 16), np.float32))
-        sizes.append(sum(a.nbytes for a in (sd.best, sd.index, sd.before, sd.after, sd.total, sd.last)))
-    assert len(set(sizes)) == 1
+        sizes.append(sum(a.nbytes for a in (sd.best, sd.index, sd.before, sd.after, sd.total, sd.total_abs,
+                                            *sd.ring)))
+    assert len(set(sizes[sd.keep:])) == 1 and len(sd.ring) == sd.keep
+
+
+def test_adaptive_running_state_is_the_batch_fit():
+    """:meth:`StreamingDepth.result_adaptive` is ``interpolate_peak(support="auto")`` of the whole
+    volume wherever the maximum is ``keep`` slices or more from both ends; nearer an end (where the
+    batch fit shifts its window inward, beyond the kept samples) it is as accurate; and its
+    reliability is Pertuz's where the model's tails end within the window it sums over."""
+    from hdrsff.focus.depth import reliability
+
+    rng = np.random.default_rng(5)
+    for p, sig_hi in ((14, 3.5), (30, 3.5), (9, 3.5), (14, 0.9)):
+        shape = (50, 60)
+        k = np.arange(p)[:, None, None]
+        mu = rng.uniform(-0.5, p - 0.5, shape)
+        sig = rng.uniform(0.6, sig_hi, shape)
+        amp = rng.uniform(0.5, 3.0, shape)
+        vol = (amp * np.exp(-0.5 * ((k - mu) / sig) ** 2) + 0.02 * rng.random((p,) + shape) + 1e-3).astype(np.float32)
+        sd = StreamingDepth()
+        for f in vol:
+            sd.push(f)
+        sub, r, idx, valid, sg, am = sd.result_adaptive()
+        want_sub, want_sig, want_amp = interpolate_peak(vol, vol.argmax(0), "gauss", support="auto")
+        np.testing.assert_array_equal(idx, vol.argmax(0))
+        inner = (idx >= sd.keep) & (idx <= p - 1 - sd.keep)
+        if p > 2 * sd.keep + 1:
+            assert inner.mean() > 0.2  # enough pixels tested
+            np.testing.assert_allclose(sub[inner], want_sub[inner], atol=1e-5)
+            np.testing.assert_allclose(sg[inner], want_sig[inner], rtol=1e-5)
+            np.testing.assert_allclose(am[inner], want_amp[inner], rtol=1e-5)
+        # near the ends, against the true peak: the median error within 10 % (+0.005 slices) of the batch fit's
+        near = ~inner & (mu > 0) & (mu < p - 1)
+        e_run = np.median(np.abs(sub - mu)[near])
+        e_bat = np.median(np.abs(want_sub - mu)[near])
+        assert e_run <= 1.1 * e_bat + 0.005, (p, e_run, e_bat)
+        if sig_hi < 1:  # narrow curves: nothing of the model beyond +-3 slices, R as Pertuz's (per pixel)
+            r1 = sd.result_adaptive(window=1)[1]
+            exact = reliability(vol, sub, sg, np.where(valid, am, 0), window=1)
+            ok = inner & valid & (exact > 0)
+            assert ok.mean() > 0.2
+            # within 0.2 dB (of 40-55 dB): the model's last bits beyond +-3 slices count as error
+            np.testing.assert_allclose(r1[ok], exact[ok], atol=0.2)
+
+
+def test_stream_running_and_fast(plain_stack):
+    _, st = plain_stack
+    auto = reconstruct_stream(stack_slices(st), align=False)
+    three = reconstruct_stream(stack_slices(st), align=False, depth="fast")
+    assert auto.params["depth"] == "running" and three.params["depth"] == "fast"
+    assert auto.params["method"] == "pixel (streaming, adaptive fit)"
+    assert three.params["reliability"] == "peak-to-mean (dB)" and auto.params["reliability"].startswith("Pertuz")
+    np.testing.assert_array_equal(auto.result.index, three.result.index)  # the same running maximum
+    assert (auto.result.subslice != three.result.subslice).any()
 
 
 def test_running_state_parabola_and_none():
@@ -312,9 +365,10 @@ def letter_512(tmp_path_factory):
 
 def test_stream_batch_depth_has_the_defaults_accuracy(letter_512):
     """``depth="batch"`` (the focus maps kept, the batch estimator and segmentation at the end): on the
-    simulated letter at the experiments' size its depth error is close to the batch defaults' and well
-    below the running state's (measured: defaults 0.218, running 0.322, batch 0.226 z-steps), and its
-    specimen mask matches the batch one."""
+    simulated letter at the experiments' size its depth error is close to the batch defaults' and below
+    the running state's, whose adaptive fit is well below its three-point fit (measured: defaults 0.218,
+    batch 0.226, running 0.252, ``depth="fast"`` 0.322 z-steps), and its specimen mask
+    matches the batch one."""
     import tifffile
 
     from hdrsff.pipeline import reconstruct
@@ -330,9 +384,11 @@ def test_stream_batch_depth_has_the_defaults_accuracy(letter_512):
 
     defaults = reconstruct(st)
     running = reconstruct_stream(stack_slices(st), source=folder)
+    three = reconstruct_stream(stack_slices(st), source=folder, depth="fast")
     batch = reconstruct_stream(stack_slices(st), source=folder, depth="batch")
     assert rmse(batch) <= 1.1 * rmse(defaults)
-    assert rmse(batch) <= 0.8 * rmse(running)
+    assert rmse(batch) <= 0.92 * rmse(running)
+    assert rmse(running) <= 0.8 * rmse(three)
     assert mask_iou(batch.mask, defaults.mask) > 0.97 and running.mask.all()  # the running state: no mask
     assert batch.params["depth"] == "batch" and batch.params["segment"]
 
@@ -357,7 +413,7 @@ def test_cli_stream_depth_batch(acquisition, tmp_path):
     import sys
 
     bad = subprocess.run([sys.executable, "-m", "hdrsff", "reconstruct", str(folder / "manifest.csv"), "--out",
-                          str(tmp_path / "b"), "--stream", "--stream-depth", "fast", "-q"], capture_output=True, text=True)
+                          str(tmp_path / "b"), "--stream", "--stream-depth", "slow", "-q"], capture_output=True, text=True)
     assert bad.returncode != 0 and "--stream-depth" in bad.stderr and "Traceback" not in bad.stderr
     assert not (tmp_path / "b").exists()  # refused before any work
 
@@ -377,28 +433,30 @@ def test_stream_box_aggregation_is_the_operator_in_its_window(plain_stack):
     _, st = plain_stack
     grey = np.stack([hio.to_gray(hio.read_image(s.frames[0].source)) for s in st.slices])
     vol = focus_volume(grey, "SML", 9)
-    got = reconstruct_stream(stack_slices(st), aggregation="box", align=False, interpolation="none")
+    got = reconstruct_stream(stack_slices(st), aggregation="box", align=False, interpolation="none", depth="fast")
     np.testing.assert_array_equal(got.result.index, vol.argmax(0))
     np.testing.assert_allclose(got.result.peak, vol.max(0), rtol=1e-5)
     want_r = 20 * np.log10(vol.max(0) / vol.astype(np.float64).mean(0))
     np.testing.assert_allclose(got.reliability, np.maximum(want_r, 0), atol=1e-3)
     assert got.params["aggregation"] == "box"
-    edge = reconstruct_stream(stack_slices(st), align=False, interpolation="none")
+    edge = reconstruct_stream(stack_slices(st), align=False, interpolation="none", depth="fast")
     assert (edge.result.index != got.result.index).any()  # the default is the edge-aware aggregation
 
 
 def test_stream_threshold_and_median(plain_stack):
-    """The running state refills the pixels below ``threshold_db`` (peak-to-mean, dB), and ``median``
-    is the median filter of the final depth map."""
+    """The running state refills the pixels below ``threshold_db`` (Pertuz's reliability; the
+    peak-to-mean ratio with ``depth="fast"``), and ``median`` is the median filter of the final depth map."""
     from hdrsff.focus.depth import _median
 
     _, st = plain_stack
-    base = reconstruct_stream(stack_slices(st), align=False)
-    strict = reconstruct_stream(stack_slices(st), align=False, threshold_db=8.0)
-    rel = base.reliability
-    assert base.result.threshold_db == 3.0 and strict.result.threshold_db == 8.0
-    np.testing.assert_array_equal(strict.result.reliable, base.result.reliable & (rel >= 8.0))
-    assert strict.result.reliable.sum() < base.result.reliable.sum()
+    for depth, default in (("fast", 3.0), ("running", None)):
+        base = reconstruct_stream(stack_slices(st), align=False, depth=depth)
+        strict = reconstruct_stream(stack_slices(st), align=False, threshold_db=15.0, depth=depth)
+        rel = base.reliability
+        assert strict.result.threshold_db == 15.0
+        assert base.result.threshold_db == default if default else 6.0 <= base.result.threshold_db <= 20.0
+        np.testing.assert_array_equal(strict.result.reliable, base.result.reliable & (rel >= 15.0))
+        assert strict.result.reliable.sum() < base.result.reliable.sum()
     med = reconstruct_stream(stack_slices(st), align=False, median=5)
     np.testing.assert_allclose(med.depth, _median(base.depth, 5), atol=1e-5)
     assert med.params["median"] == 5

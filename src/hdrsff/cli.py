@@ -62,7 +62,7 @@ def reconstruct(
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
     follow: bool = typer.Option(False, "--follow", help="Process the slices as they are written (a growing manifest, or a folder with --z-step) and finish when --slices have arrived or nothing new came for --follow-timeout s. Implies --stream."),
     stream: bool = typer.Option(False, "--stream", help="Streaming reconstruction: every slice processed once as it is read, memory independent of the number of slices (3-point peak fit, no segmentation; see --stream-depth). It takes --aggregation, --interp, --median, --threshold-db and --response-method, and refuses the options it does not have (--method quadtree, --tonemap other than local, --grabcut, --align-still-px, --save-radiance, --save-tonemapped)."),
-    stream_depth: str = typer.Option("running", "--stream-depth", help="--stream/--follow: running (per-pixel running state, memory independent of the number of slices) | batch (the focus maps kept, then the batch depth estimator and segmentation: about the defaults' accuracy, ~1 s more after the last slice, memory growing with the slices)."),
+    stream_depth: str = typer.Option("running", "--stream-depth", help="--stream/--follow: running (per-pixel running state, memory independent of the number of slices: the batch's adaptive peak fit on 5 neighbours kept on each side, Pertuz's reliability) | fast (the running state with the three-point fit and the peak-to-mean reliability: least work, less accurate) | batch (the focus maps kept, then the batch depth estimator and segmentation: about the defaults' accuracy, ~1 s more after the last slice, memory growing with the slices)."),
     slices: Optional[int] = typer.Option(None, "--slices", help="--follow: number of slices to expect."),
     follow_timeout: float = typer.Option(10.0, "--follow-timeout", help="--follow: seconds without a new image that end the stack."),
 ):
@@ -71,8 +71,8 @@ def reconstruct(
 
     from . import pipeline
 
-    if stream_depth not in ("running", "batch"):
-        raise HdrsffError(f"--stream-depth must be running or batch, not {stream_depth!r}")
+    if stream_depth not in ("running", "fast", "batch"):
+        raise HdrsffError(f"--stream-depth must be running, fast or batch, not {stream_depth!r}")
     if out_dir.exists() and not out_dir.is_dir():
         raise HdrsffError(f"{out_dir}: exists and is not a folder (--out must be a folder)")
     _preload(report=not no_report, mesh=not no_mesh and mesh_format != "ply")

@@ -15,11 +15,14 @@ the few slices the tone mapper's look-ahead holds, and the previous slice's radi
 registration.
 
 Differences from :func:`hdrsff.pipeline.reconstruct` (the batch pipeline, which sees the whole
-stack): the peak is interpolated from three samples (Pertuz's ``gauss3P``; the batch fit adapts
-its support to the curve's width); the reliability is the peak-to-mean ratio of the focus curve
-in dB (Pertuz's fitting-error measure needs the whole curve); the registration is chained from
-slice to slice without the stack-wide fit of the magnification; there is no segmentation (the
-mask is the whole frame).  The outputs are on the reference (middle) slice's grid as formats.md
+stack), with the default ``depth="running"``: the peak is fitted as the batch fits it, but from the
+five samples kept on each side of the maximum (the same fit but within five slices of the stack's
+ends); Pertuz's reliability sums the fitting error over three slices on each side and counts the
+rest of the curve as error; the bimodality, end and floor gates and the halo re-pick need the
+whole curve and are not applied (the halo gate is); the registration is chained from slice to
+slice without the stack-wide fit of the magnification; there is no segmentation (the mask is the
+whole frame).  ``depth="fast"`` keeps one sample on each side (the three-point fit, the
+peak-to-mean reliability); ``depth="batch"`` keeps the focus maps and runs the batch estimator.  The outputs are on the reference (middle) slice's grid as formats.md
 requires.  ``benchmarks/bench_hdr.py`` measures both.
 """
 from __future__ import annotations
@@ -43,20 +46,33 @@ class StreamingDepth:
     """Running state of the per-pixel focus maximum over slices that arrive one at a time.
 
     Kept per pixel: the largest focus value ``F_k`` so far, its slice ``k``, the values at
-    ``k - 1`` and ``k + 1`` (the latter filled when slice ``k + 1`` arrives), the sum of all
-    values (for the mean), and the previous slice's map -- six float maps, whatever the number of
-    slices.  :meth:`result` interpolates the peak by the three-point Gaussian fit (Pertuz's
-    ``gauss3P``, the parabola through ``ln F`` at ``k - 1, k, k + 1``, non-uniform z allowed) and
-    returns the sub-slice index and the reliability ``20 log10(F_k / mean F)`` (dB).
+    ``k - 1 .. k - n`` and ``k + 1 .. k + n`` (``n = keep`` neighbours on each side; those after
+    ``k`` are filled as the slices arrive), the sums of the values and of their magnitudes, and
+    (shared by all pixels) the last ``n`` maps -- ``3 n + 4`` maps whatever the number of slices.
 
-    Equal, for the depth, to :func:`hdrsff.focus.depth.interpolate_peak` with ``support=1`` on
-    the whole volume away from the stack ends (``tests/test_stream.py``); a peak at the first or
-    last slice stays at that slice.
+    :meth:`result` interpolates the peak by the three-point Gaussian fit (Pertuz's ``gauss3P``,
+    the parabola through ``ln F`` at ``k - 1, k, k + 1``, non-uniform z allowed) and returns the
+    reliability ``20 log10(F_k / mean F)`` (dB): equal, for the depth, to
+    :func:`hdrsff.focus.depth.interpolate_peak` with ``support=1`` on the whole volume away from
+    the stack ends (``tests/test_stream.py``); a peak at the first or last slice stays there.
+
+    :meth:`result_adaptive` (``keep >= AUTO_HMAX``, the default) is the batch estimator's fit on
+    the kept neighbours: :func:`hdrsff.focus.depth.interpolate_peak` with ``support="auto"``
+    (the support adapted to the curve's width, at most ``AUTO_HMAX`` slices on each side, the end
+    fit), the same values wherever the vertex lies within ``keep`` slices of the maximum, and
+    Pertuz's reliability from the fitting error over ``RELIABILITY_HALF`` slices on each side of
+    the maximum, the rest of the curve counted as error (its model taken as 0).
     """
 
-    def __init__(self):
+    def __init__(self, keep: int | None = None):
+        from .focus.depth import AUTO_HMAX
+
+        self.keep = AUTO_HMAX if keep is None else int(keep)
+        if self.keep < 1:
+            raise ValueError(f"keep must be >= 1, got {keep}")
         self.n = 0
-        self.best = self.index = self.before = self.after = self.total = self.last = None
+        self.best = self.index = self.before = self.after = self.total = self.total_abs = self.last = None
+        self.ring: list[np.ndarray] = []  # the last ``keep`` maps, newest last
         self.z: list[float] = []
 
     def push(self, focus_map, z_um: float | None = None) -> np.ndarray:
@@ -67,24 +83,46 @@ class StreamingDepth:
         if k == 0:
             self.best = f.copy()
             self.index = np.zeros(f.shape, np.int32)
-            self.before = np.full(f.shape, np.nan, np.float32)
-            self.after = np.full(f.shape, np.nan, np.float32)
+            self.before = np.full((self.keep,) + f.shape, np.nan, np.float32)  # before[j - 1] = F(k - j)
+            self.after = np.full((self.keep,) + f.shape, np.nan, np.float32)  # after[j - 1] = F(k + j)
             self.total = f.astype(np.float64)
+            self.total_abs = np.abs(f).astype(np.float64)
             self.last = f.copy()
+            self.ring = [self.last]
             self.n = 1
             return np.ones(f.shape, bool)
         if f.shape != self.best.shape:
             raise ValueError(f"focus map of shape {f.shape}, expected {self.best.shape}")
-        np.copyto(self.after, f, where=self.index == k - 1)  # the right neighbour of a peak at k - 1
+        reach = min(self.keep, k)
+        if reach == 1:
+            np.copyto(self.after[0], f, where=self.index == k - 1)  # the right neighbour of a peak at k - 1
+        else:  # the j-th right neighbour of the peaks at k - j, j <= keep
+            dist = np.int32(k) - self.index  # slices since each pixel's maximum
+            for j in range(1, reach + 1):
+                np.copyto(self.after[j - 1], f, where=dist == j)
         new = f > self.best
-        np.copyto(self.before, self.last, where=new)
+        if reach == 1:
+            np.copyto(self.before[0], self.ring[-1], where=new)
+            np.copyto(self.after[0], np.float32(np.nan), where=new)
+        else:
+            at = np.flatnonzero(new)
+            for j in range(1, reach + 1):
+                self.before[j - 1].reshape(-1)[at] = self.ring[-j].reshape(-1)[at]
+            self.after.reshape(self.keep, -1)[:, at] = np.float32(np.nan)
         np.copyto(self.best, f, where=new)
         self.index[new] = k
-        self.after[new] = np.nan
         self.total += f
+        self.total_abs += np.abs(f)
         self.last = f
+        self.ring.append(f)
+        if len(self.ring) > self.keep:
+            del self.ring[0]
         self.n += 1
         return new
+
+    def _neighbour(self, o: int) -> np.ndarray:
+        """``F(k + o)`` per pixel (``k`` its maximum), ``|o| <= keep``; NaN outside the stack."""
+        return self.best if o == 0 else (self.before[-o - 1] if o < 0 else self.after[o - 1])
 
     def result(self, interpolation: str = "gauss"):
         """``(subslice, reliability_db, index)`` after the last slice (float32, float32, int32).
@@ -102,18 +140,19 @@ class StreamingDepth:
         z = np.asarray(self.z, np.float64)
         idx = self.index
         sub = idx.astype(np.float32)
+        before, after = self.before[0], self.after[0]
         if p >= 3 and interpolation != "none":
-            inner = (idx > 0) & (idx < p - 1) & np.isfinite(self.before) & np.isfinite(self.after)
+            inner = (idx > 0) & (idx < p - 1) & np.isfinite(before) & np.isfinite(after)
             if interpolation == "gauss":
-                inner &= (self.before > 0) & (self.after > 0) & (self.best > 0)
+                inner &= (before > 0) & (after > 0) & (self.best > 0)
             i = np.clip(idx, 1, p - 2)
             pos = np.abs(z - z[0]).astype(np.float32)  # increasing for a monotone stack either way
             xm, x0, xp = pos[i - 1], pos[i], pos[i + 1]
             value = np.log if interpolation == "gauss" else np.asarray
             with np.errstate(divide="ignore", invalid="ignore"):
-                lm = value(np.where(inner, self.before, 1)).astype(np.float32)
+                lm = value(np.where(inner, before, 1)).astype(np.float32)
                 l0 = value(np.where(inner, self.best, 1)).astype(np.float32)
-                lp = value(np.where(inner, self.after, 1)).astype(np.float32)
+                lp = value(np.where(inner, after, 1)).astype(np.float32)
                 h1, h3 = x0 - xm, xp - x0
                 d1, d3 = (lm - l0) / h1, (lp - l0) / h3
                 c = (d1 + d3) / (h1 + h3)
@@ -129,6 +168,104 @@ class StreamingDepth:
             r = 20.0 * np.log10(self.best / mean)
         r = np.where(np.isfinite(r) & (mean > 0), np.maximum(r, 0), 0).astype(np.float32)
         return sub, r, idx.copy()
+
+    def adaptive(self) -> bool:
+        """Whether :meth:`result_adaptive` applies: the batch fit's neighbours kept, three slices or
+        more, equally spaced to 0.1 % (the local windows are fitted in slice units; a manifest's z
+        rounded to 1 nm on 13.13 um steps is uneven by 0.008 %)."""
+        if self.n < 3 or self.keep < _auto_hmax():
+            return False
+        dz = np.diff(np.asarray(self.z, np.float64))
+        return bool(dz[0] != 0 and np.allclose(dz, dz[0], rtol=1e-3, atol=0))
+
+    def result_adaptive(self, interpolation: str = "gauss", window: int = 9):
+        """The batch estimator's peak fit and reliability from the kept neighbours.
+
+        Returns ``(subslice, reliability_db, index, valid, sigma, amplitude)``: the fit of
+        :func:`hdrsff.focus.depth.interpolate_peak` with ``support="auto"`` (``interpolation``
+        ``"gauss"``, or ``"none"`` for the fit's width and height only), evaluated on a window of
+        ``2 keep + 1`` slices around each pixel's maximum (shifted to lie inside the stack, so the
+        ends are where they are in the stack).  The same values where the maximum is at least
+        ``keep`` slices from both ends; nearer an end the batch fit shifts its window inward (up to
+        ``2 AUTO_HMAX`` slices from the maximum) and this one uses the samples it kept (the others
+        get zero weight).  And Pertuz's
+        reliability (:func:`hdrsff.focus.depth.reliability`) with the fitting error summed over
+        ``RELIABILITY_HALF`` slices on each side of the maximum plus the magnitudes of the rest of
+        the curve (the running sum less the window's: those samples are counted as all error), which
+        is lower than the exact R where the model's tails reach beyond the window.  ``window``: the
+        reliability's box (Pertuz's ``nhsize``).  Needs :meth:`adaptive`.
+        """
+        from ._threads import parallel
+        from .focus.depth import _fit, _reliability_of
+
+        if interpolation not in ("gauss", "none"):
+            raise ValueError(f"interpolation must be 'gauss' or 'none', not {interpolation!r}")
+        if not self.adaptive():
+            raise ValueError("result_adaptive needs >= 3 equally spaced slices and keep >= AUTO_HMAX")
+        p, n = self.n, self.keep
+        h, w = self.best.shape
+        k_len = min(p, 2 * n + 1)
+        idx = self.index
+        start = np.clip(idx - n, 0, p - k_len).astype(np.int32)  # the window's first slice
+        if k_len == 2 * n + 1:  # centred on the maximum: the neighbours in order (NaN beyond the ends)
+            local = np.concatenate([self.before[::-1], self.best[None], self.after])
+            near = np.flatnonzero((idx - n != start).reshape(-1))
+        else:
+            local = np.zeros((k_len, h, w), np.float32)
+            near = np.arange(h * w)
+        # within keep of an end (or a short stack): the window starts at ``start``; samples not kept
+        # (more than keep slices from the maximum) are 0, which the fit weighs 0 (unused)
+        if near.size:
+            flat = local.reshape(-1)
+            npx = h * w
+            for j in range(k_len):
+                flat[j * npx + near] = 0
+            i_n, s_n = idx.reshape(-1)[near], start.reshape(-1)[near]
+
+            def put(o):  # each offset writes its own plane of every near pixel: threads do not overlap
+                j = i_n + o - s_n
+                ok = np.flatnonzero((j >= 0) & (j < k_len) & (i_n + o >= 0) & (i_n + o < p))
+                flat[j[ok].astype(np.intp) * npx + near[ok]] = self._neighbour(o).reshape(-1)[near[ok]]
+
+            parallel(put, range(-n, n + 1))
+        sub_l, sig, amp, valid, centre_l = _fit(local, idx - start, interpolation, None, "auto", 1)
+        sub = (sub_l + start).astype(np.float32)
+        centre = (centre_l + start).astype(np.float32)
+        amp_r = np.where(valid, amp, np.float32(0)).astype(np.float32)
+        inv = np.float32(-0.5) / np.square(np.maximum(sig, np.float32(1e-6)))
+        err = np.zeros((h, w), np.float32)
+        seen = np.zeros((h, w), np.float32)
+        with np.errstate(over="ignore", invalid="ignore"):
+            for o in range(-RELIABILITY_HALF, RELIABILITY_HALF + 1):
+                at = idx + o
+                ok = (at >= 0) & (at < p)
+                v = np.where(ok, self._neighbour(o), np.float32(0))
+                d = at.astype(np.float32) - centre
+                model = amp_r * np.exp(d * d * inv)
+                err += np.where(ok, np.abs(v - model), np.float32(0))
+                seen += np.abs(v)
+            err += np.maximum(self.total_abs - seen, 0).astype(np.float32)
+            rel = err / (np.float32(p) * self.best)
+        bad = ~(np.isfinite(rel) & (self.best > 0) & (amp_r > 0) & np.isfinite(amp_r)
+                & (sig <= np.float32(max(p / 3.0, 1.5))))
+        rel = np.where(bad, np.float32(1), rel).astype(np.float32)
+        r = _reliability_of(rel, bad, window)
+        return sub, r, idx.copy(), valid, sig, amp
+
+
+def _auto_hmax() -> int:
+    from .focus.depth import AUTO_HMAX
+
+    return AUTO_HMAX
+
+
+RELIABILITY_HALF = 3
+"""Slices on each side of the maximum over which :meth:`StreamingDepth.result_adaptive` sums the
+fitting error (the rest of the curve counts as error).  Chosen on the stream's focus maps
+(``depth="batch"``'s, the batch fit and fill on them, whole-frame RMSE in z-steps): on the 1024 x 768
+benchmark stack 1.870 with 3 slices, 2.350 with 5, 2.446 with the exact R of the whole curve; on the
+simulated specimens at 512 x 384 (seeds 0, 1) within 0.01 of each other.  docs/performance.md has
+the running state's figures."""
 
 
 INTERPOLATIONS = ("gauss", "parabola", "none")
@@ -304,14 +441,13 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
         ``window`` box (:func:`hdrsff.focus.focus_volume` of each slice, as the pipeline's
         ``aggregation="box"``).
     interpolation : {"gauss", "parabola", "none"}
-        Sub-slice peak interpolation: the running state's three-point fits
-        (:meth:`StreamingDepth.result`), or ``estimate_depth``'s with ``depth="batch"``.
+        Sub-slice peak interpolation (the method of :func:`hdrsff.focus.depth.interpolate_peak`).
     median : int
         Side of a median filter on the final depth map (0 = none).
     threshold_db : float, optional
-        Reliability threshold (dB) below which a pixel is refilled from its neighbours: of the
-        peak-to-mean ratio for ``depth="running"`` (default :data:`_PEAK_RATIO_DB`), of Pertuz's
-        reliability for ``depth="batch"`` (default: ``estimate_depth``'s adaptive threshold).
+        Reliability threshold (dB) below which a pixel is refilled from its neighbours: Pertuz's
+        reliability (default: ``estimate_depth``'s adaptive threshold), or with ``depth="fast"``
+        the peak-to-mean ratio (default :data:`_PEAK_RATIO_DB`).
     segment : bool
         ``depth="batch"``: segment the specimen (otherwise, and in the running state, the mask is
         every pixel).
@@ -323,8 +459,15 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
     progress : callable(stage, done, total), optional
     source : path, optional
         What the slices came from (for ``summary.json``).
-    depth : {"running", "batch"}
-        ``"running"``: the per-pixel running state (memory independent of the number of slices).
+    depth : {"running", "fast", "batch"}
+        ``"running"`` (default): the per-pixel running state, memory independent of the number of
+        slices; the peak fitted as the batch estimator fits it, on the ``AUTO_HMAX`` neighbours kept
+        on each side of every pixel's maximum, with Pertuz's reliability from that fit, its
+        adaptive threshold and the batch's fill (:meth:`StreamingDepth.result_adaptive`; needs
+        equally spaced slices, else as ``"fast"``; ``interpolation="parabola"`` too).
+        ``"fast"``: the running state with one neighbour on each side, the three-point fit and the
+        peak-to-mean reliability (:meth:`StreamingDepth.result`): less work per slice and ~0.5 s
+        less after the last one at 1024 x 768, less accurate.
         ``"batch"``: every slice's focus map and focus image are kept (two float32 stacks) and,
         once the last slice is in, the batch estimator :func:`hdrsff.focus.depth.estimate_depth`
         runs on them with the pipeline's settings (adaptive peak fit, Pertuz's reliability, the
@@ -351,8 +494,8 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
     """
     from .align import MODELS, Alignment, PairRegistrar, coverage_mask, unwarp_slice, warp_slice
     from .focus import focus_volume, get_operator
-    from .focus.depth import (EDGE_SIGMA_RANGE, POINT_OPERATORS, DepthResult, HaloState, aggregate_slice,
-                              fill_unreliable, index_to_z)
+    from .focus.depth import (EDGE_SIGMA_RANGE, FILL_SIGMA_RANGE, POINT_OPERATORS, DepthResult, HaloState,
+                              _adaptive_threshold, aggregate_slice, fill_unreliable, index_to_z)
     from ._threads import workers
     from .merge import merge_bracket
     from .pipeline import AGGREGATIONS, Reconstruction, _Timer
@@ -370,8 +513,8 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
         raise HdrsffError(f"unknown alignment model {align_model!r}; choose one of {', '.join(MODELS)}")
     if window < 1 or window % 2 == 0:
         raise HdrsffError(f"--window must be a positive odd number of pixels, got {window}")
-    if depth not in ("running", "batch"):
-        raise HdrsffError(f"--stream-depth must be 'running' or 'batch', not {depth!r}")
+    if depth not in STREAM_DEPTHS:
+        raise HdrsffError(f"--stream-depth must be one of {', '.join(STREAM_DEPTHS)}, not {depth!r}")
     if aggregation not in AGGREGATIONS:
         raise HdrsffError(f"unknown aggregation {aggregation!r}; choose one of {', '.join(AGGREGATIONS)}")
     if interpolation not in INTERPOLATIONS:
@@ -393,7 +536,7 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
     inv = -0.5 / EDGE_SIGMA_RANGE ** 2
     r = window // 2
 
-    state = StreamingDepth()
+    state = StreamingDepth(keep=None if depth == "running" else 1)
     halo_state = HaloState(window)  # the batch depth's halo gate, folded slice by slice
     arrived: list = []
     maps: list[np.ndarray] = []  # slice-0 grid -> slice k
@@ -557,6 +700,7 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
             kept_images.append(img)
         n += 1
         progress("streaming", n, n)
+    state.ring.clear()  # the last maps, kept for the next slice's neighbours: no slice comes
     if n == 0:
         raise HdrsffError(f"{source}: no slice arrived")
     P = n
@@ -566,7 +710,13 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
     if P > 1 and not order_ok:
         raise HdrsffError(f"{source}: streaming needs the slices in increasing (or decreasing) z order")
     with timer("depth"):
-        sub, rel, idx = state.result("gauss" if keep else interpolation)
+        adaptive = False
+        fit_sigma = None
+        if depth_mode == "running" and interpolation != "parabola" and state.adaptive():
+            adaptive = True
+            sub, rel, idx, valid, fit_sigma, _ = state.result_adaptive(interpolation, window)
+        else:
+            sub, rel, idx = state.result("gauss" if keep else interpolation)
         # all-in-focus: the display at the peak, blended with its neighbour towards the sub-slice peak
         t = (sub - idx.astype(np.float32))[..., None]
         aif = np.where(t >= 0, disp_best * (1 - t) + disp_after * t, disp_best * (1 + t) - disp_before * t)
@@ -582,12 +732,17 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
             kept_images.clear()
             depth0, rel, reliable, sub, idx = batch.depth, batch.reliability, batch.reliable, batch.subslice, batch.index
         else:
-            thr = _PEAK_RATIO_DB if threshold_db is None else float(threshold_db)
-            reliable = rel >= np.float32(thr)
+            if adaptive:  # Pertuz's reliability, the batch's adaptive threshold and fill
+                thr = _adaptive_threshold(rel, valid, threshold_db)
+                reliable = valid & (rel >= np.float32(thr))
+            else:
+                thr = _PEAK_RATIO_DB if threshold_db is None else float(threshold_db)
+                reliable = rel >= np.float32(thr)
             if P >= 3:  # peaks that are a brighter neighbour's defocused edge (hdrsff.focus.depth.halo)
                 reliable &= ~halo_state.result()
             depth0 = index_to_z(sub, z)  # the fractional index runs along the arrival order
-            depth0 = fill_unreliable(depth0, reliable, guide, median=int(median))
+            depth0 = fill_unreliable(depth0, reliable, guide, median=int(median),
+                                     **({"sigma_range": FILL_SIGMA_RANGE} if adaptive else {}))
     # onto the reference slice's grid: slice-0 grid -> ref grid is maps[ref]^-1
     mats = np.stack(maps)
     to_ref = np.linalg.inv(np.vstack([mats[ref], [0, 0, 1]]))
@@ -612,7 +767,9 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
     result = DepthResult(depth=depth.astype(np.float32), index=idx_r, subslice=sub_r.astype(np.float32),
                          reliability=rel.astype(np.float32), reliable=reliable,
                          peak=onto_ref(state.best if batch is None else batch.peak, cv2.INTER_LINEAR),
-                         sigma=np.ones(shape, np.float32) if batch is None else onto_ref(batch.sigma, cv2.INTER_LINEAR),
+                         sigma=(onto_ref(batch.sigma, cv2.INTER_LINEAR) if batch is not None else
+                                np.ones(shape, np.float32) if fit_sigma is None else
+                                onto_ref(fit_sigma, cv2.INTER_LINEAR)),
                          z=z.astype(np.float32), threshold_db=thr if batch is None else batch.threshold_db)
     st = hio.Stack(Path(source) if source is not None else Path("."),
                    [hio.Slice(a.z_um, list(a.sources)) for a in arrived], int(shape[0]), int(shape[1]),
@@ -625,11 +782,14 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
         alignment = Alignment(ref_maps, ref, cov, scale, shift, np.ones(P), align_model, pairs, [], 1.0)
     params = {
         "mode": "stream", "focus": op.name, "window": int(window), "depth": depth_mode,
-        "method": "pixel (streaming, 3-point)" if batch is None else "pixel (streaming, batch estimator)",
+        "method": ("pixel (streaming, batch estimator)" if batch is not None else
+                   "pixel (streaming, adaptive fit)" if adaptive else "pixel (streaming, 3-point)"),
         "aggregation": aggregation,
         "interpolation": ({"gauss": "gauss3P", "parabola": "parabola3P", "none": "none"}[interpolation]
-                          if batch is None else interpolation),
-        "median": int(median), "reliability": "peak-to-mean (dB)" if batch is None else "Pertuz (dB)",
+                          if batch is None and not adaptive else interpolation),
+        "median": int(median),
+        "reliability": ("Pertuz (dB)" if batch is not None else
+                        f"Pertuz (dB, +-{RELIABILITY_HALF} slices)" if adaptive else "peak-to-mean (dB)"),
         "threshold_db": result.threshold_db, "segment": batch is not None and bool(segment),
         "response_method": None if response is not None else str(response_method).lower(),
         "align": alignment is not None,
@@ -679,6 +839,9 @@ def _batch_depth(fmaps, images, maps, z, op_name: str, window: int, guide, hdr: 
         res.subslice = (np.float32(p - 1) - res.subslice).astype(np.float32)
     return res, mask
 
+
+STREAM_DEPTHS = ("running", "fast", "batch")
+"""The depth estimators of :func:`reconstruct_stream` (``depth=``, ``--stream-depth``)."""
 
 STREAM_REGISTRATION_SIZE = 256
 """Working size (px, longer side) of the stream's slice-to-slice registration."""
