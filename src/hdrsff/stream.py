@@ -264,7 +264,7 @@ RELIABILITY_HALF = 3
 fitting error (the rest of the curve counts as error).  Chosen on the stream's focus maps
 (``depth="batch"``'s, the batch fit and fill on them, whole-frame RMSE in z-steps): on the 1024 x 768
 benchmark stack 1.870 with 3 slices, 2.350 with 5, 2.446 with the exact R of the whole curve; on the
-simulated specimens at 512 x 384 (seeds 0, 1) within 0.01 of each other.  docs/performance.md has
+simulated specimens at 512 x 384 (seeds 0, 1) 3 and 5 slices within 0.01 of each other.  docs/performance.md has
 the running state's figures."""
 
 
