@@ -413,7 +413,8 @@ def test_cli_stream_depth_batch(acquisition, tmp_path):
     import sys
 
     bad = subprocess.run([sys.executable, "-m", "hdrsff", "reconstruct", str(folder / "manifest.csv"), "--out",
-                          str(tmp_path / "b"), "--stream", "--stream-depth", "slow", "-q"], capture_output=True, text=True)
+                          str(tmp_path / "b"), "--stream", "--stream-depth", "slow", "-q"],
+                         capture_output=True, text=True)
     assert bad.returncode != 0 and "--stream-depth" in bad.stderr and "Traceback" not in bad.stderr
     assert not (tmp_path / "b").exists()  # refused before any work
 

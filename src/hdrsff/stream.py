@@ -15,15 +15,16 @@ the few slices the tone mapper's look-ahead holds, and the previous slice's radi
 registration.
 
 Differences from :func:`hdrsff.pipeline.reconstruct` (the batch pipeline, which sees the whole
-stack), with the default ``depth="running"``: the peak is fitted as the batch fits it, but from the
-five samples kept on each side of the maximum (the same fit but within five slices of the stack's
-ends); Pertuz's reliability sums the fitting error over three slices on each side and counts the
-rest of the curve as error; the bimodality, end and floor gates and the halo re-pick need the
-whole curve and are not applied (the halo gate is); the registration is chained from slice to
-slice without the stack-wide fit of the magnification; there is no segmentation (the mask is the
-whole frame).  ``depth="fast"`` keeps one sample on each side (the three-point fit, the
-peak-to-mean reliability); ``depth="batch"`` keeps the focus maps and runs the batch estimator.  The outputs are on the reference (middle) slice's grid as formats.md
-requires.  ``benchmarks/bench_hdr.py`` measures both.
+stack), with the default ``depth="running"``: the peak is fitted as the batch fits it, from the
+five samples kept on each side of the maximum (the same values except within five slices of the
+stack's ends, where the batch fit reaches further); Pertuz's reliability sums the fitting error
+over three slices on each side and counts the rest of the curve as error; the bimodality, end and
+floor gates and the halo re-pick need the whole curve and are not applied (the halo gate is); the
+registration is chained from slice to slice without the stack-wide fit of the magnification;
+there is no segmentation (the mask is the whole frame).  ``depth="fast"`` keeps one sample on
+each side (the three-point fit, the peak-to-mean reliability); ``depth="batch"`` keeps the focus
+maps and runs the batch estimator.  The outputs are on the reference (middle) slice's grid as
+formats.md requires.  ``benchmarks/bench_hdr.py`` measures both.
 """
 from __future__ import annotations
 
@@ -59,7 +60,7 @@ class StreamingDepth:
     :meth:`result_adaptive` (``keep >= AUTO_HMAX``, the default) is the batch estimator's fit on
     the kept neighbours: :func:`hdrsff.focus.depth.interpolate_peak` with ``support="auto"``
     (the support adapted to the curve's width, at most ``AUTO_HMAX`` slices on each side, the end
-    fit), the same values wherever the vertex lies within ``keep`` slices of the maximum, and
+    fit), the same values wherever the maximum is ``keep`` slices or more from both ends, and
     Pertuz's reliability from the fitting error over ``RELIABILITY_HALF`` slices on each side of
     the maximum, the rest of the curve counted as error (its model taken as 0).
     """
@@ -264,8 +265,8 @@ RELIABILITY_HALF = 3
 fitting error (the rest of the curve counts as error).  Chosen on the stream's focus maps
 (``depth="batch"``'s, the batch fit and fill on them, whole-frame RMSE in z-steps): on the 1024 x 768
 benchmark stack 1.870 with 3 slices, 2.350 with 5, 2.446 with the exact R of the whole curve; on the
-simulated specimens at 512 x 384 (seeds 0, 1) 3 and 5 slices within 0.01 of each other.  docs/performance.md has
-the running state's figures."""
+simulated specimens at 512 x 384 (seeds 0, 1) 3 and 5 slices within 0.01 of each other.
+docs/performance.md has the running state's figures."""
 
 
 INTERPOLATIONS = ("gauss", "parabola", "none")
