@@ -499,3 +499,7 @@ def test_cli_stream_refuses_the_options_it_does_not_have(acquisition, tmp_path):
         assert r.returncode != 0 and extra[0] in r.stderr and "--stream" in r.stderr, (extra, r.stderr)
         assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
         assert not (tmp_path / "o").exists()
+    from hdrsff.cli import _check_stream_options
+
+    _check_stream_options(method="pixel", tonemap="FS-LTMO", grabcut=False, align_still_px=None,
+                          save_radiance=False, save_tonemapped=False)  # local's other names are local

@@ -135,7 +135,13 @@ def reconstruct(
 def _check_stream_options(*, method, tonemap, grabcut, align_still_px, save_radiance, save_tonemapped) -> None:
     """--stream / --follow: refuse the options the streaming reconstruction does not have (rather than
     ignore them): each slice is tone-mapped by the streaming FS-LTMO and dropped once measured."""
-    given = [(method != "pixel", f"--method {method}"), (tonemap != "local", f"--tonemap {tonemap}"),
+    from .tonemap import get as tonemapper
+
+    try:
+        local = tonemapper(tonemap).name == "local"
+    except KeyError:
+        local = False
+    given = [(method != "pixel", f"--method {method}"), (not local, f"--tonemap {tonemap}"),
              (grabcut, "--grabcut"), (align_still_px is not None, "--align-still-px"),
              (save_radiance, "--save-radiance"), (save_tonemapped, "--save-tonemapped")]
     bad = [text for on, text in given if on]
