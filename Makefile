@@ -30,6 +30,7 @@ bench: bytecode
 	$(PY) benchmarks/bench_reconstruct.py
 	$(PY) benchmarks/bench_hdr.py
 	$(PY) benchmarks/bench_follow.py
+	$(PY) benchmarks/bench_floor.py
 
 clean:
 	rm -rf $(VENV) demo-out .pytest_cache
