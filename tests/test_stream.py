@@ -12,7 +12,7 @@ import pytest
 import hdrsff
 from hdrsff import io as hio
 from hdrsff.focus.depth import interpolate_peak
-from hdrsff.stream import StreamingDepth, follow, reconstruct_stream, stack_slices
+from hdrsff.stream import StreamingDepth, _Arrived, follow, reconstruct_stream, stack_slices
 
 
 def _gauss_volume(p=11, shape=(40, 50), seed=0, z=None):
@@ -503,3 +503,22 @@ def test_cli_stream_refuses_the_options_it_does_not_have(acquisition, tmp_path):
 
     _check_stream_options(method="pixel", tonemap="FS-LTMO", grabcut=False, align_still_px=None,
                           save_radiance=False, save_tonemapped=False)  # local's other names are local
+
+
+@pytest.mark.parametrize("name", ["stack4", "stack6"])
+def test_stream_running_fit_on_the_wlsr_stacks(name):
+    """On data it was not tuned on (the WLSR stacks, 41 plain slices with ground truth), the running
+    state's adaptive fit is as accurate as the batch estimator on the same focus maps and well below
+    the three-point state (measured, RMSE in slices, fast / running / batch: stack4 0.378 / 0.262 /
+    0.258, stack6 0.183 / 0.130 / 0.130)."""
+    from _wlsr import load, rmse
+
+    stack, ref = load(name)
+    frames = [np.rint(s * 255).astype(np.uint8) for s in stack]
+
+    def slices():
+        for k, g in enumerate(frames):
+            yield _Arrived(float(k), [g], [None], [None])
+
+    got = {d: rmse(reconstruct_stream(slices(), depth=d, align=False).depth, ref) for d in ("fast", "running", "batch")}
+    assert got["running"] <= 1.05 * got["batch"] and got["running"] <= 0.75 * got["fast"], got

@@ -10,8 +10,6 @@ reach <= 0.30 on both, without spikes.
 """
 from __future__ import annotations
 
-from pathlib import Path
-
 import cv2
 import numpy as np
 import pytest
@@ -20,31 +18,15 @@ from hdrsff.focus import OPERATORS, focus_volume
 from hdrsff.focus.depth import estimate_depth
 from hdrsff.focus.quadtree import quadtree_depth
 
-DATA = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "wlsr_synthetic_gt"
-
-
-def _load(name):
-    folder = DATA / name
-    if not (folder / "reference_depth.npy").is_file():
-        pytest.skip(f"WLSR data not found at {folder}")
-    imgs = []
-    for i in range(1, 42):
-        g = cv2.imread(str(folder / f"image_{i}.jpg"), cv2.IMREAD_GRAYSCALE)
-        assert g is not None, f"cannot read image_{i}.jpg"
-        imgs.append(g.astype(np.float32) / 255.0)
-    return np.stack(imgs), -np.load(folder / "reference_depth.npy")
+from _wlsr import DATA
+from _wlsr import load as _load
+from _wlsr import rmse as _rmse
 
 
 @pytest.fixture(scope="module", params=["stack4", "stack6"])
 def wlsr(request):
     stack, ref = _load(request.param)
     return request.param, stack, ref
-
-
-def _rmse(depth, ref):
-    h, w = ref.shape
-    e = depth[20:20 + h, 20:20 + w] - ref
-    return float(np.sqrt(np.mean(e * e)))
 
 
 def _spikes(depth):
