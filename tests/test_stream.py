@@ -61,7 +61,7 @@ def test_state_does_not_grow_with_the_number_of_slices():
     for k in range(30):
         sd.push(np.random.default_rng(k).random((16, 16), np.float32))
         sizes.append(sum(a.nbytes for a in (sd.best, sd.index, sd.before, sd.after, sd.total, sd.total_abs,
-                                            *sd.ring)))
+                                            sd.low, *sd.ring)))
     assert len(set(sizes[sd.keep:])) == 1 and len(sd.ring) == sd.keep
 
 
@@ -83,7 +83,8 @@ def test_adaptive_running_state_is_the_batch_fit():
         sd = StreamingDepth()
         for f in vol:
             sd.push(f)
-        sub, r, idx, valid, sg, am = sd.result_adaptive()
+        fit = sd.result_adaptive()
+        sub, idx, valid, sg, am = fit.subslice, fit.index, fit.valid, fit.sigma, fit.amplitude
         want_sub, want_sig, want_amp = interpolate_peak(vol, vol.argmax(0), "gauss", support="auto")
         np.testing.assert_array_equal(idx, vol.argmax(0))
         inner = (idx >= sd.keep) & (idx <= p - 1 - sd.keep)
@@ -98,12 +99,40 @@ def test_adaptive_running_state_is_the_batch_fit():
         e_bat = np.median(np.abs(want_sub - mu)[near])
         assert e_run <= 1.1 * e_bat + 0.005, (p, e_run, e_bat)
         if sig_hi < 1:  # narrow curves: nothing of the model beyond +-3 slices, R as Pertuz's (per pixel)
-            r1 = sd.result_adaptive(window=1)[1]
+            r1 = sd.result_adaptive(window=1).reliability
             exact = reliability(vol, sub, sg, np.where(valid, am, 0), window=1)
             ok = inner & valid & (exact > 0)
             assert ok.mean() > 0.2
             # within 0.2 dB (of 40-55 dB): the model's last bits beyond +-3 slices count as error
             np.testing.assert_allclose(r1[ok], exact[ok], atol=0.2)
+
+
+def test_adaptive_running_state_bimodality_on_its_window():
+    """``AdaptiveFit.bimodal`` is :func:`hdrsff.focus.depth.bimodal` of the curves with the samples more
+    than ``keep`` slices from the maximum set to the curve's minimum, which is the floor instead of the
+    median; it finds a second peak within the window and ignores a single one."""
+    from hdrsff.focus.depth import bimodal
+
+    rng = np.random.default_rng(7)
+    p, shape = 16, (40, 50)
+    k = np.arange(p)[:, None, None]
+    mu = rng.uniform(0, p - 1, shape)
+    second = mu + rng.choice([-4.0, -3.0, 3.0, 4.0, 8.0], shape)  # 8: beyond the kept samples
+    h2 = np.where(rng.random(shape) < 0.5, rng.uniform(0.6, 0.9, shape), 0.0)
+    vol = (np.exp(-0.5 * ((k - mu) / 0.8) ** 2) + h2 * np.exp(-0.5 * ((k - second) / 0.8) ** 2)
+           + 0.01 * rng.random((p,) + shape)).astype(np.float32)
+    for offset in (0.0, -0.5):  # a floor below 0 takes the other path
+        v = vol + np.float32(offset)
+        sd = StreamingDepth()
+        for f in v:
+            sd.push(f)
+        got = sd.result_adaptive().bimodal
+        idx = v.argmax(0)
+        low = v.min(0)
+        masked = np.where(np.abs(k - idx) <= sd.keep, v, low).astype(np.float32)
+        np.testing.assert_array_equal(got, bimodal(masked, idx, median=low))
+    near = (h2 > 0) & (np.abs(second - mu) <= 4) & (second > 0.5) & (second < p - 1.5)
+    assert got[near].mean() > 0.9 and not got[h2 == 0].any()
 
 
 def test_stream_running_and_fast(plain_stack):
@@ -367,7 +396,7 @@ def test_stream_batch_depth_has_the_defaults_accuracy(letter_512):
     """``depth="batch"`` (the focus maps kept, the batch estimator and segmentation at the end): on the
     simulated letter at the experiments' size its depth error is close to the batch defaults' and below
     the running state's, whose adaptive fit is well below its three-point fit (measured: defaults 0.218,
-    batch 0.226, running 0.252, ``depth="fast"`` 0.322 z-steps), and its specimen mask
+    batch 0.226, running 0.244, ``depth="fast"`` 0.322 z-steps), and its specimen mask
     matches the batch one."""
     import tifffile
 
@@ -387,7 +416,7 @@ def test_stream_batch_depth_has_the_defaults_accuracy(letter_512):
     three = reconstruct_stream(stack_slices(st), source=folder, depth="fast")
     batch = reconstruct_stream(stack_slices(st), source=folder, depth="batch")
     assert rmse(batch) <= 1.1 * rmse(defaults)
-    assert rmse(batch) <= 0.92 * rmse(running)
+    assert rmse(batch) <= rmse(running)
     assert rmse(running) <= 0.8 * rmse(three)
     assert mask_iou(batch.mask, defaults.mask) > 0.97 and running.mask.all()  # the running state: no mask
     assert batch.params["depth"] == "batch" and batch.params["segment"]

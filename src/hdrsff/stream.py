@@ -18,9 +18,10 @@ Differences from :func:`hdrsff.pipeline.reconstruct` (the batch pipeline, which 
 stack), with the default ``depth="running"``: the peak is fitted as the batch fits it, from the
 five samples kept on each side of the maximum (the same values except within five slices of the
 stack's ends, where the batch fit reaches further); Pertuz's reliability sums the fitting error
-over three slices on each side and counts the rest of the curve as error; the bimodality, end and
-floor gates and the halo re-pick need the whole curve and are not applied (the halo gate is); the
-registration is chained from slice to slice without the stack-wide fit of the magnification;
+over three slices on each side and counts the rest of the curve as error; the bimodality test
+looks for a second peak among the kept samples, above the curve's minimum instead of its median;
+the end and floor gates and the halo re-pick need the whole curve and are not applied (the halo
+gate is); the registration is chained from slice to slice without the stack-wide fit of the magnification;
 there is no segmentation (the mask is the whole frame).  ``depth="fast"`` keeps one sample on
 each side (the three-point fit, the peak-to-mean reliability); ``depth="batch"`` keeps the focus
 maps and runs the batch estimator.  The outputs are on the reference (middle) slice's grid as
@@ -48,8 +49,9 @@ class StreamingDepth:
 
     Kept per pixel: the largest focus value ``F_k`` so far, its slice ``k``, the values at
     ``k - 1 .. k - n`` and ``k + 1 .. k + n`` (``n = keep`` neighbours on each side; those after
-    ``k`` are filled as the slices arrive), the sums of the values and of their magnitudes, and
-    (shared by all pixels) the last ``n`` maps -- ``3 n + 4`` maps whatever the number of slices.
+    ``k`` are filled as the slices arrive), the sums of the values and of their magnitudes, their
+    minimum, and (shared by all pixels) the last ``n`` maps -- ``3 n + 5`` maps whatever the number
+    of slices.
 
     :meth:`result` interpolates the peak by the three-point Gaussian fit (Pertuz's ``gauss3P``,
     the parabola through ``ln F`` at ``k - 1, k, k + 1``, non-uniform z allowed) and returns the
@@ -62,7 +64,8 @@ class StreamingDepth:
     (the support adapted to the curve's width, at most ``AUTO_HMAX`` slices on each side, the end
     fit), the same values wherever the maximum is ``keep`` slices or more from both ends, and
     Pertuz's reliability from the fitting error over ``RELIABILITY_HALF`` slices on each side of
-    the maximum, the rest of the curve counted as error (its model taken as 0).
+    the maximum, the rest of the curve counted as error (its model taken as 0), and the bimodality
+    test on the kept samples.
     """
 
     def __init__(self, keep: int | None = None):
@@ -72,7 +75,8 @@ class StreamingDepth:
         if self.keep < 1:
             raise ValueError(f"keep must be >= 1, got {keep}")
         self.n = 0
-        self.best = self.index = self.before = self.after = self.total = self.total_abs = self.last = None
+        self.best = self.index = self.before = self.after = self.total = self.total_abs = self.low = None
+        self.last = None
         self.ring: list[np.ndarray] = []  # the last ``keep`` maps, newest last
         self.z: list[float] = []
 
@@ -88,6 +92,7 @@ class StreamingDepth:
             self.after = np.full((self.keep,) + f.shape, np.nan, np.float32)  # after[j - 1] = F(k + j)
             self.total = f.astype(np.float64)
             self.total_abs = np.abs(f).astype(np.float64)
+            self.low = f.copy()  # the curve's minimum: the floor of the windowed bimodality test
             self.last = f.copy()
             self.ring = [self.last]
             self.n = 1
@@ -114,6 +119,7 @@ class StreamingDepth:
         self.index[new] = k
         self.total += f
         self.total_abs += np.abs(f)
+        np.minimum(self.low, f, out=self.low)
         self.last = f
         self.ring.append(f)
         if len(self.ring) > self.keep:
@@ -179,10 +185,10 @@ class StreamingDepth:
         dz = np.diff(np.asarray(self.z, np.float64))
         return bool(dz[0] != 0 and np.allclose(dz, dz[0], rtol=1e-3, atol=0))
 
-    def result_adaptive(self, interpolation: str = "gauss", window: int = 9):
-        """The batch estimator's peak fit and reliability from the kept neighbours.
+    def result_adaptive(self, interpolation: str = "gauss", window: int = 9) -> "AdaptiveFit":
+        """The batch estimator's peak fit, reliability and bimodality test from the kept neighbours.
 
-        Returns ``(subslice, reliability_db, index, valid, sigma, amplitude)``: the fit of
+        Returns an :class:`AdaptiveFit`: the fit of
         :func:`hdrsff.focus.depth.interpolate_peak` with ``support="auto"`` (``interpolation``
         ``"gauss"``, or ``"none"`` for the fit's width and height only), evaluated on a window of
         ``2 keep + 1`` slices around each pixel's maximum (shifted to lie inside the stack, so the
@@ -194,10 +200,13 @@ class StreamingDepth:
         ``RELIABILITY_HALF`` slices on each side of the maximum plus the magnitudes of the rest of
         the curve (the running sum less the window's: those samples are counted as all error), which
         is lower than the exact R where the model's tails reach beyond the window.  ``window``: the
-        reliability's box (Pertuz's ``nhsize``).  Needs :meth:`adaptive`.
+        reliability's box (Pertuz's ``nhsize``).  And :func:`hdrsff.focus.depth.bimodal` on the
+        window (the samples not kept set to the floor), with the curve's minimum as its floor
+        instead of the median (which a running state cannot keep): a second peak within ``keep``
+        slices of the maximum.  Needs :meth:`adaptive`.
         """
         from ._threads import parallel
-        from .focus.depth import _fit, _reliability_of
+        from .focus.depth import _fit, _reliability_of, bimodal
 
         if interpolation not in ("gauss", "none"):
             raise ValueError(f"interpolation must be 'gauss' or 'none', not {interpolation!r}")
@@ -230,6 +239,18 @@ class StreamingDepth:
 
             parallel(put, range(-n, n + 1))
         sub_l, sig, amp, valid, centre_l = _fit(local, idx - start, interpolation, None, "auto", 1)
+        # the bimodality test on the same window.  The samples not kept (near pixels only, 0 in the window)
+        # lie beyond +-keep of the maximum: never between it and a candidate, and where the floor is >= 0
+        # (focus measures are) their height above it, -floor <= 0, is never a peak and leaves a kept
+        # neighbour's local maximum as the floor would; below 0 they are set to the floor
+        if near.size and float(self.low.min()) < 0:
+            low = self.low.reshape(-1)[near]
+            for j in range(k_len):
+                o = s_n + j - i_n
+                out = np.flatnonzero((np.abs(o) > n) | (i_n + o < 0) | (i_n + o >= p))
+                flat[j * npx + near[out]] = low[out]
+        bim = bimodal(local, idx - start, median=self.low)
+        del local
         sub = (sub_l + start).astype(np.float32)
         centre = (centre_l + start).astype(np.float32)
         amp_r = np.where(valid, amp, np.float32(0)).astype(np.float32)
@@ -251,7 +272,22 @@ class StreamingDepth:
                 & (sig <= np.float32(max(p / 3.0, 1.5))))
         rel = np.where(bad, np.float32(1), rel).astype(np.float32)
         r = _reliability_of(rel, bad, window)
-        return sub, r, idx.copy(), valid, sig, amp
+        return AdaptiveFit(sub, r, idx.copy(), valid, sig, amp, bim)
+
+
+@dataclass
+class AdaptiveFit:
+    """:meth:`StreamingDepth.result_adaptive`: per pixel (H, W) the sub-slice peak, Pertuz's reliability
+    (dB), the slice of the maximum, whether the fit exists, the fitted width (slices) and height, and
+    the windowed bimodality test (True: a second peak)."""
+
+    subslice: np.ndarray
+    reliability: np.ndarray
+    index: np.ndarray
+    valid: np.ndarray
+    sigma: np.ndarray
+    amplitude: np.ndarray
+    bimodal: np.ndarray
 
 
 def _auto_hmax() -> int:
@@ -715,7 +751,8 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
         fit_sigma = None
         if depth_mode == "running" and interpolation != "parabola" and state.adaptive():
             adaptive = True
-            sub, rel, idx, valid, fit_sigma, _ = state.result_adaptive(interpolation, window)
+            fit = state.result_adaptive(interpolation, window)
+            sub, rel, idx, valid, fit_sigma = fit.subslice, fit.reliability, fit.index, fit.valid, fit.sigma
         else:
             sub, rel, idx = state.result("gauss" if keep else interpolation)
         # all-in-focus: the display at the peak, blended with its neighbour towards the sub-slice peak
@@ -735,7 +772,7 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
         else:
             if adaptive:  # Pertuz's reliability, the batch's adaptive threshold and fill
                 thr = _adaptive_threshold(rel, valid, threshold_db)
-                reliable = valid & (rel >= np.float32(thr))
+                reliable = valid & (rel >= np.float32(thr)) & ~fit.bimodal
             else:
                 thr = _PEAK_RATIO_DB if threshold_db is None else float(threshold_db)
                 reliable = rel >= np.float32(thr)
