@@ -195,15 +195,17 @@ class StreamingDepth:
         ends are where they are in the stack).  The same values where the maximum is at least
         ``keep`` slices from both ends; nearer an end the batch fit shifts its window inward (up to
         ``2 AUTO_HMAX`` slices from the maximum) and this one uses the samples it kept (the others
-        get zero weight).  And Pertuz's
-        reliability (:func:`hdrsff.focus.depth.reliability`) with the fitting error summed over
-        ``RELIABILITY_HALF`` slices on each side of the maximum plus the magnitudes of the rest of
-        the curve (the running sum less the window's: those samples are counted as all error), which
-        is lower than the exact R where the model's tails reach beyond the window.  ``window``: the
-        reliability's box (Pertuz's ``nhsize``).  And :func:`hdrsff.focus.depth.bimodal` on the
-        window (the samples not kept set to the floor), with the curve's minimum as its floor
-        instead of the median (which a running state cannot keep): a second peak within ``keep``
-        slices of the maximum.  Needs :meth:`adaptive`.
+        get zero weight).
+
+        Pertuz's reliability (:func:`hdrsff.focus.depth.reliability`) with the fitting error summed
+        over ``RELIABILITY_HALF`` slices on each side of the maximum plus the magnitudes of the rest
+        of the curve (the running sum less the window's: those samples are counted as all error),
+        which is lower than the exact R where the model's tails reach beyond the window.
+        ``window``: the reliability's box (Pertuz's ``nhsize``).
+
+        :func:`hdrsff.focus.depth.bimodal` on the window (the samples not kept at the floor), with
+        the curve's minimum as its floor instead of the median (which a running state cannot keep):
+        a second peak within ``keep`` slices of the maximum.  Needs :meth:`adaptive`.
         """
         from ._threads import parallel
         from .focus.depth import _fit, _reliability_of, bimodal
