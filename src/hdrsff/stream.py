@@ -207,8 +207,10 @@ class StreamingDepth:
         the curve's minimum as its floor instead of the median (which a running state cannot keep):
         a second peak within ``keep`` slices of the maximum.  Needs :meth:`adaptive`.
         """
+        from concurrent.futures import ThreadPoolExecutor
+
         from ._threads import parallel
-        from .focus.depth import _fit, _reliability_of, bimodal
+        from .focus.depth import _fit, bimodal
 
         if interpolation not in ("gauss", "none"):
             raise ValueError(f"interpolation must be 'gauss' or 'none', not {interpolation!r}")
@@ -251,11 +253,24 @@ class StreamingDepth:
                 o = s_n + j - i_n
                 out = np.flatnonzero((np.abs(o) > n) | (i_n + o < 0) | (i_n + o >= p))
                 flat[j * npx + near[out]] = low[out]
-        bim = bimodal(local, idx - start, median=self.low)
-        del local
         sub = (sub_l + start).astype(np.float32)
         centre = (centre_l + start).astype(np.float32)
-        amp_r = np.where(valid, amp, np.float32(0)).astype(np.float32)
+        with ThreadPoolExecutor(1, thread_name_prefix="hdrsff-reliability") as ex:  # beside the bimodality test
+            r_job = ex.submit(self._reliability, idx, centre, sig, np.where(valid, amp, np.float32(0)), window)
+            bim = bimodal(local, idx - start, median=self.low)
+            del local
+            r = r_job.result()
+        return AdaptiveFit(sub, r, idx.copy(), valid, sig, amp, bim)
+
+
+    def _reliability(self, idx, centre, sig, amp_r, window):
+        """Pertuz's R (dB) of :meth:`result_adaptive`: the fitting error over ``RELIABILITY_HALF`` slices
+        on each side of the maximum, the rest of the curve counted as error."""
+        from .focus.depth import _reliability_of
+
+        p = self.n
+        h, w = idx.shape
+        amp_r = amp_r.astype(np.float32)
         inv = np.float32(-0.5) / np.square(np.maximum(sig, np.float32(1e-6)))
         err = np.zeros((h, w), np.float32)
         seen = np.zeros((h, w), np.float32)
@@ -273,8 +288,7 @@ class StreamingDepth:
         bad = ~(np.isfinite(rel) & (self.best > 0) & (amp_r > 0) & np.isfinite(amp_r)
                 & (sig <= np.float32(max(p / 3.0, 1.5))))
         rel = np.where(bad, np.float32(1), rel).astype(np.float32)
-        r = _reliability_of(rel, bad, window)
-        return AdaptiveFit(sub, r, idx.copy(), valid, sig, amp, bim)
+        return _reliability_of(rel, bad, window)
 
 
 @dataclass
