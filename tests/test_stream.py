@@ -68,7 +68,7 @@ def test_state_does_not_grow_with_the_number_of_slices():
 def test_adaptive_running_state_is_the_batch_fit():
     """:meth:`StreamingDepth.result_adaptive` is ``interpolate_peak(support="auto")`` of the whole
     volume wherever the maximum is ``keep`` slices or more from both ends; nearer an end (where the
-    batch fit shifts its window inward, beyond the kept samples) it is as accurate; and its
+    batch fit shifts its window inward, beyond the kept samples) its median error is within 10 %; and its
     reliability is Pertuz's where the model's tails end within the window it sums over."""
     from hdrsff.focus.depth import reliability
 
