@@ -21,11 +21,11 @@ stack's ends, where the batch fit reaches further); Pertuz's reliability sums th
 over three slices on each side and counts the rest of the curve as error; the bimodality test
 looks for a second peak among the kept samples, above the curve's minimum instead of its median;
 the end and floor gates and the halo re-pick need the whole curve and are not applied (the halo
-gate is); the registration is chained from slice to slice without the stack-wide fit of the magnification;
-there is no segmentation (the mask is the whole frame).  ``depth="fast"`` keeps one sample on
-each side (the three-point fit, the peak-to-mean reliability); ``depth="batch"`` keeps the focus
-maps and runs the batch estimator.  The outputs are on the reference (middle) slice's grid as
-formats.md requires.  ``benchmarks/bench_hdr.py`` measures both.
+gate is); the registration is chained from slice to slice without the stack-wide fit of the
+magnification; there is no segmentation (the mask is the whole frame).  ``depth="fast"`` keeps
+one sample on each side (the three-point fit, the peak-to-mean reliability); ``depth="batch"``
+keeps the focus maps and runs the batch estimator.  The outputs are on the reference (middle)
+slice's grid as formats.md requires.  ``benchmarks/bench_hdr.py`` measures both.
 """
 from __future__ import annotations
 
@@ -40,6 +40,7 @@ import numpy as np
 from . import io as hio
 from ._threads import pmap
 from .errors import HdrsffError, InputError
+from .focus.depth import AUTO_HMAX
 
 __all__ = ["StreamingDepth", "reconstruct_stream", "follow", "stack_slices"]
 
@@ -69,8 +70,6 @@ class StreamingDepth:
     """
 
     def __init__(self, keep: int | None = None):
-        from .focus.depth import AUTO_HMAX
-
         self.keep = AUTO_HMAX if keep is None else int(keep)
         if self.keep < 1:
             raise ValueError(f"keep must be >= 1, got {keep}")
@@ -180,7 +179,7 @@ class StreamingDepth:
         """Whether :meth:`result_adaptive` applies: the batch fit's neighbours kept, three slices or
         more, equally spaced to 0.1 % (the local windows are fitted in slice units; a manifest's z
         rounded to 1 nm on 13.13 um steps is uneven by 0.008 %)."""
-        if self.n < 3 or self.keep < _auto_hmax():
+        if self.n < 3 or self.keep < AUTO_HMAX:
             return False
         dz = np.diff(np.asarray(self.z, np.float64))
         return bool(dz[0] != 0 and np.allclose(dz, dz[0], rtol=1e-3, atol=0))
@@ -304,12 +303,6 @@ class AdaptiveFit:
     sigma: np.ndarray
     amplitude: np.ndarray
     bimodal: np.ndarray
-
-
-def _auto_hmax() -> int:
-    from .focus.depth import AUTO_HMAX
-
-    return AUTO_HMAX
 
 
 RELIABILITY_HALF = 3
