@@ -69,3 +69,90 @@ def test_info_reports_the_bracket(acquisition):
     assert info["is_hdr"] and info["n_slices"] == acq.n_slices and info["n_frames"] == acq.n_slices * acq.n_exposures
     np.testing.assert_allclose(info["distinct_exposures_s"], sorted(acq.exposures_s))
     assert info["bit_depth"] == 8 and info["width"] == 128 and info["height"] == 96
+
+
+def test_calibrate_takes_one_bracket(acquisition, tmp_path):
+    """`hdrsff calibrate` needs exposure brackets, not a focal stack: one bracket (one z) is a
+    manifest or a folder it takes, and the curve it writes is the Python API's on those frames
+    (to the CSV's 10 digits) and the camera's true one within 0.1 stop; `reconstruct` still
+    refuses fewer than 3 slices."""
+    from _camera import observed_range, rms_stops
+
+    from hdrsff.response import Response, calibrate
+
+    acq, folder = acquisition
+    rows = (folder / "manifest.csv").read_text().splitlines()
+    z0 = rows[1].split(",")[1]
+    one = folder / "one_bracket.csv"
+    one.write_text("\n".join([rows[0]] + [r for r in rows[1:] if r.split(",")[1] == z0]) + "\n")
+    exe = [sys.executable, "-m", "hdrsff"]
+    r = subprocess.run(exe + ["calibrate", str(one), "--out", str(tmp_path / "r.csv")], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    got = Response.from_csv(tmp_path / "r.csv")
+    bracket = np.stack(acq.frames[0])
+    api = calibrate([bracket], [[acq.exposure(0, q) for q in range(acq.n_exposures)]])
+    np.testing.assert_allclose(got.log_exposure, api.log_exposure, atol=1e-8)
+    truth = Response.from_csv(folder / "truth" / "response.csv").log_exposure
+    lo, hi = observed_range([bracket])
+    err = rms_stops(got.log_exposure, truth, lo, hi)[0]
+    print(f"one bracket: {err:.4f} stops over values {lo}..{hi}")
+    assert err < 0.1
+    # a folder of the bracket's frames, exposures in EXIF, no z step (calibration does not use z)
+    exif_dir = tmp_path / "exif"
+    exif_dir.mkdir()
+    for q in range(acq.n_exposures):
+        t = Fraction(acq.exposure(0, q)).limit_denominator(1_000_000)
+        tifffile.imwrite(exif_dir / f"img_{q}.tif", acq.frames[0][q],
+                         extratags=[(33434, "2I", 1, (t.numerator, t.denominator), True)])
+    r = subprocess.run(exe + ["calibrate", str(exif_dir), "--bracket", str(acq.n_exposures),
+                              "--out", str(tmp_path / "f.csv")], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    np.testing.assert_allclose(Response.from_csv(tmp_path / "f.csv").log_exposure, api.log_exposure, atol=1e-8)
+    # shape from focus still needs 3 slices: one line, the manifest named, nothing written
+    r = subprocess.run(exe + ["reconstruct", str(one), "--out", str(tmp_path / "o")], capture_output=True, text=True)
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert r.returncode != 0 and len(lines) == 1 and "one_bracket.csv" in lines[0] and "at least 3" in lines[0]
+    assert "Traceback" not in r.stderr and not (tmp_path / "o").exists()
+
+
+def _one_line_error(r, name: str) -> str:
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert r.returncode == 2 and len(lines) == 1 and name in lines[0] and "Traceback" not in r.stderr, r.stderr
+    return lines[0]
+
+
+def test_unwritable_outputs_are_one_line_errors(acquisition, tmp_path):
+    """An output the system refuses (here a file where its folder should be) ends `calibrate`,
+    `simulate` and `evaluate` in one line naming it, exit status 2, no traceback, nothing else
+    touched."""
+    acq, folder = acquisition
+    blocker = tmp_path / "a_file"
+    blocker.write_text("keep me\n")
+    exe = [sys.executable, "-m", "hdrsff"]
+    run = lambda *a: subprocess.run(exe + [str(x) for x in a], capture_output=True, text=True)  # noqa: E731
+    line = _one_line_error(run("calibrate", folder / "manifest.csv", "--out", blocker / "r.csv"), "r.csv")
+    assert "response curve" in line
+    _one_line_error(run("simulate", "dome", "--out", blocker, "--width", 64, "--height", 48, "--slices", 3), "a_file")
+    _one_line_error(run("simulate", "dome", "--out", blocker / "acq", "--width", 64, "--height", 48, "--slices", 3),
+                    "acq")
+    truth = folder / "truth" / "height_um.tiff"
+    _one_line_error(run("evaluate", truth, "--truth", truth, "--error-map", blocker / "e.png"), "a_file")
+    assert blocker.read_text() == "keep me\n"
+
+
+def test_os_errors_reach_the_user_as_one_line(monkeypatch, capsys, tmp_path):
+    """An OSError that no stage turned into a message of its own (a full disk, say) still ends in
+    one line naming the file, exit status 2, no traceback; markup-like characters in the path
+    are printed as they are."""
+    from hdrsff import cli
+
+    where = str(tmp_path / "[red]run" / "x.png")
+
+    def full_disk(*_a, **_k):
+        raise OSError(28, "No space left on device", where)
+
+    monkeypatch.setattr("hdrsff.io.load_stack", full_disk)
+    with pytest.raises(SystemExit) as e:
+        cli.main(["info", str(tmp_path)])
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert e.value.code == 2 and lines == [f"error: {where}: No space left on device"]

@@ -12,6 +12,7 @@ from typing import Optional
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 
 from .errors import HdrsffError
 
@@ -26,7 +27,7 @@ out = Console(highlight=False)
 
 
 def _fail(msg: str, code: int = 2):
-    err.print(f"[bold red]error:[/] {msg}", soft_wrap=True)
+    err.print(f"[bold red]error:[/] {escape(str(msg))}", soft_wrap=True)
     raise typer.Exit(code)
 
 
@@ -256,16 +257,24 @@ def calibrate(
     stack: Path = typer.Argument(..., help="CSV manifest (or folder) with exposure brackets."),
     out_csv: Path = typer.Option(..., "--out", "-o", help="Response CSV to write (a PNG plot goes beside it)."),
     method: str = typer.Option("debevec", "--method", help="debevec | robertson | mitsunaga."),
-    z_step: Optional[float] = typer.Option(None, "--z-step", help="Slice spacing in micrometres (folder/TIFF input)."),
+    z_step: Optional[float] = typer.Option(None, "--z-step", help="Slice spacing in micrometres (folder/TIFF input; "
+                                           "not needed: calibration does not use z)."),
+    glob: Optional[str] = typer.Option(None, "--glob", help="Folder input: only images matching this pattern."),
+    bracket: int = typer.Option(1, "--bracket", help="Folder input: N consecutive images per z (EXIF exposures)."),
 ):
-    """Recover the camera response curve from the exposure brackets of a stack."""
+    """Recover the camera response curve from the exposure brackets of a stack (one bracket is enough)."""
     import numpy as np
 
     from . import io as hio
     from .pipeline import _calibration_slices
     from .response import calibrate as calibrate_response
 
-    st = hio.load_stack(stack, z_step=z_step)
+    kw = {"pattern": glob} if glob else {}
+    if bracket != 1:
+        kw["bracket"] = bracket
+    if z_step is None and _needs_step(stack):
+        z_step = 1.0  # a folder or TIFF gets its z from a step; the calibration does not use z
+    st = hio.load_stack(stack, z_step=z_step, min_slices=1, **kw)
     if not st.is_hdr:
         raise HdrsffError(f"{stack}: no exposure brackets (one image per slice): nothing to calibrate")
     if np.dtype(st.dtype) != np.uint8:
@@ -277,10 +286,21 @@ def calibrate(
         resp = calibrate_response(brackets, exposures, method=method)
     except ValueError as e:
         raise HdrsffError(f"{stack}: calibration failed: {e}") from None
-    out_csv.parent.mkdir(parents=True, exist_ok=True)
-    resp.to_csv(out_csv)
-    resp.plot(out_csv.with_suffix(".png"))
+    try:
+        out_csv.parent.mkdir(parents=True, exist_ok=True)
+        resp.to_csv(out_csv)
+        resp.plot(out_csv.with_suffix(".png"))
+    except OSError as e:
+        raise HdrsffError(f"{out_csv}: cannot write the response curve ({e.strerror or e})") from None
     out.print(f"wrote {out_csv} and {out_csv.with_suffix('.png')} ({resp.method}, {resp.channels} channel(s))")
+
+
+def _needs_step(path: Path) -> bool:
+    """Whether ``path`` is a stack whose z positions come from ``--z-step``: a folder of images
+    without a manifest, or a TIFF (whose metadata may give its step, or not)."""
+    if path.is_dir():
+        return not (path / "manifest.csv").is_file()
+    return path.suffix.lower() in (".tif", ".tiff")
 
 
 @app.command()
@@ -319,12 +339,17 @@ def simulate(
         raise HdrsffError("--slices must be at least 3")
     if supersample < 1:
         raise HdrsffError("--supersample must be a positive integer")
+    if out_dir.exists() and not out_dir.is_dir():
+        raise HdrsffError(f"{out_dir}: exists and is not a folder")
+    if out_dir.exists() and any(out_dir.iterdir()) and not overwrite:  # before the simulation, which takes a while
+        raise HdrsffError(f"{out_dir}: folder exists and is not empty (use --overwrite)")
     acq = sim.simulate(scene, height=height, width=width, n_slices=slices, mode=mode, noise=noise,
                        colour=colour, seed=seed, drift_px=drift, magnification=magnification,
                        supersample=supersample, **kw)
-    if out_dir.exists() and any(out_dir.iterdir()) and not overwrite:
-        raise HdrsffError(f"{out_dir}: folder exists and is not empty (use --overwrite)")
-    folder = sim.write_acquisition(acq, out_dir, overwrite=overwrite)
+    try:
+        folder = sim.write_acquisition(acq, out_dir, overwrite=overwrite)
+    except OSError as e:
+        raise HdrsffError(f"{out_dir}: cannot write the acquisition ({e.strerror or e})") from None
     out.print(f"wrote {folder / 'manifest.csv'} ({slices} slices x {acq.n_exposures} exposure(s)) and truth/")
 
 
@@ -385,8 +410,11 @@ def evaluate(
         raise HdrsffError(f"{depth}: {e}") from None
     png = error_map or depth.with_name(depth.stem + "_error.png")
     steps = stats.in_steps()
-    metrics.write_error_map(png, d, t, m, z_step_um=z_step, offset_um=stats.offset_removed_um,
-                            title=f"{depth.name} − {truth.name}: RMSE {stats.rmse_um:.3f} µm")
+    try:
+        metrics.write_error_map(png, d, t, m, z_step_um=z_step, offset_um=stats.offset_removed_um,
+                                title=f"{depth.name} − {truth.name}: RMSE {stats.rmse_um:.3f} µm")
+    except OSError as e:
+        raise HdrsffError(f"{png}: cannot write the error map ({e.strerror or e})") from None
     if as_json:
         out.print(json.dumps({**stats.as_dict(), "error_map": str(png)}, indent=2), markup=False, soft_wrap=True)
         return
@@ -409,7 +437,11 @@ def main(argv=None):
     try:
         app(args=argv, standalone_mode=False)
     except HdrsffError as e:
-        err.print(f"[bold red]error:[/] {e}", soft_wrap=True)
+        err.print(f"[bold red]error:[/] {escape(str(e))}", soft_wrap=True)
+        sys.exit(2)
+    except OSError as e:  # the system refused a file (permissions, a full disk, a file where a folder should be)
+        where = f"{e.filename}: " if e.filename else ""
+        err.print(f"[bold red]error:[/] {escape(where + str(e.strerror or e))}", soft_wrap=True)
         sys.exit(2)
     except typer.Exit as e:
         sys.exit(e.exit_code)

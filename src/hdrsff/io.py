@@ -324,7 +324,8 @@ class Stack:
 # --------------------------------------------------------------------------------------------
 # loading
 # --------------------------------------------------------------------------------------------
-def load_stack(path, *, z_step=None, z_start: float = 0.0, bracket: int = 1, pattern: str | None = None) -> Stack:
+def load_stack(path, *, z_step=None, z_start: float = 0.0, bracket: int = 1, pattern: str | None = None,
+               min_slices: int = MIN_SLICES) -> Stack:
     """Open the stack the user named: a CSV manifest, a folder of images, or a multi-page TIFF.
 
     Parameters
@@ -340,6 +341,9 @@ def load_stack(path, *, z_step=None, z_start: float = 0.0, bracket: int = 1, pat
         z of the first slice in micrometres when z comes from a step.
     bracket, pattern :
         Folder options, see :func:`read_folder`.
+    min_slices : int
+        Fewest slices (distinct z) accepted: :data:`MIN_SLICES` for shape from focus; 1 where only
+        the exposure brackets are used (``hdrsff calibrate``).
 
     Raises
     ------
@@ -357,16 +361,16 @@ def load_stack(path, *, z_step=None, z_start: float = 0.0, bracket: int = 1, pat
             if folder_only:
                 raise InputError(manifest, "the folder has a manifest.csv: bracket and pattern apply only to "
                                            "folders of images without one")
-            return read_manifest(manifest)
-        return read_folder(p, z_step, z_start, bracket=bracket, pattern=pattern)
+            return read_manifest(manifest, min_slices=min_slices)
+        return read_folder(p, z_step, z_start, bracket=bracket, pattern=pattern, min_slices=min_slices)
     if folder_only:
         raise InputError(p, "bracket and pattern apply only to a folder of images")
     suffix = p.suffix.lower()
     if suffix == ".csv":
         _no_step_for_manifest(p, z_step, z_start)
-        return read_manifest(p)
+        return read_manifest(p, min_slices=min_slices)
     if suffix in _TIFF_SUFFIXES:
-        return read_tiff_stack(p, z_step, z_start)
+        return read_tiff_stack(p, z_step, z_start, min_slices=min_slices)
     raise InputError(p, "not a stack: give a CSV manifest (.csv), a folder of images, or a multi-page TIFF (.tif)")
 
 
@@ -375,7 +379,7 @@ def _no_step_for_manifest(path, z_step, z_start):
         raise InputError(path, "a manifest gives the z of every image itself: drop the z step / z start options")
 
 
-def read_manifest(path) -> Stack:
+def read_manifest(path, *, min_slices: int = MIN_SLICES) -> Stack:
     """Read a stack manifest (formats.md, "Stack manifest (CSV)").
 
     The first non-blank line is the header; it must name the columns ``file`` and ``z_um``
@@ -386,7 +390,8 @@ def read_manifest(path) -> Stack:
     a cell is empty, the exposure is the image's EXIF ExposureTime, else None.
 
     Only image headers are read (PNG IHDR, JPEG markers via PIL, TIFF tags via tifffile), in
-    parallel threads; pixels are decoded later by :meth:`Stack.read`.
+    parallel threads; pixels are decoded later by :meth:`Stack.read`.  ``min_slices``: the fewest
+    distinct z accepted (:func:`load_stack`).
 
     Raises
     ------
@@ -448,9 +453,9 @@ def read_manifest(path) -> Stack:
         parsed.append((line, name, img, z, exposure))
 
     n_z = len({round(p[3], _Z_DECIMALS) for p in parsed})
-    if n_z < MIN_SLICES:
+    if n_z < min_slices:
         raise InputError(path, f"only {n_z} slice(s) (distinct z_um values); "
-                               f"shape from focus needs at least {MIN_SLICES}")
+                               f"shape from focus needs at least {min_slices}")
 
     headers = _read_headers([(p[2], p[4] is None) for p in parsed])
     for (line, name, _img, _z, _e), hdr in zip(parsed, headers):
@@ -586,7 +591,8 @@ def _item_error(source, line, name, problem) -> InputError:
     return InputError(source, f"image '{name}': {problem}", row=line)
 
 
-def read_folder(path, z_step=None, z_start: float = 0.0, *, bracket: int = 1, pattern: str | None = None) -> Stack:
+def read_folder(path, z_step=None, z_start: float = 0.0, *, bracket: int = 1, pattern: str | None = None,
+                min_slices: int = MIN_SLICES) -> Stack:
     """Read a folder of images, sorted by name in natural order (``image_2`` before ``image_10``).
 
     Parameters
@@ -603,6 +609,8 @@ def read_folder(path, z_step=None, z_start: float = 0.0, *, bracket: int = 1, pa
         form one exposure bracket; their exposure times must come from EXIF.
     pattern : str, optional
         Shell-style pattern the file names must match (keyword), e.g. ``"pcb_*.jpg"``.
+    min_slices : int
+        The fewest slices accepted (keyword, :func:`load_stack`).
 
     Slice k has z = ``z_start + k * z_step``.  Exposure times come from EXIF where present.
     Raises InputError naming the folder or the offending image.
@@ -631,9 +639,9 @@ def read_folder(path, z_step=None, z_start: float = 0.0, *, bracket: int = 1, pa
     if len(files) % bracket:
         raise InputError(path, f"{len(files)} images is not a whole number of brackets of {bracket}")
     n_slices = len(files) // bracket
-    if n_slices < MIN_SLICES:
+    if n_slices < min_slices:
         raise InputError(path, f"only {n_slices} slice(s) ({len(files)} images); "
-                               f"shape from focus needs at least {MIN_SLICES}")
+                               f"shape from focus needs at least {min_slices}")
 
     headers = _read_headers([(f, True) for f in files])
     for f, hdr in zip(files, headers):
@@ -681,7 +689,7 @@ def _natural_key(name: str):
     return tuple(int(p) if i % 2 else p.casefold() for i, p in enumerate(parts)), name
 
 
-def read_tiff_stack(path, z_step=None, z_start: float = 0.0) -> Stack:
+def read_tiff_stack(path, z_step=None, z_start: float = 0.0, *, min_slices: int = MIN_SLICES) -> Stack:
     """Read a multi-page TIFF (plain, ImageJ hyperstack or OME-TIFF) as a focal stack.
 
     The first image series is used.  Its axes other than Y, X and samples (S, the RGB channels of
@@ -718,8 +726,8 @@ def read_tiff_stack(path, z_step=None, z_start: float = 0.0) -> Stack:
     c_ax = meta["c_axis"]
     n_z = shape[axes.index(z_ax)] if z_ax else 1
     n_c = shape[axes.index(c_ax)] if c_ax else 1
-    if n_z < MIN_SLICES:
-        raise InputError(path, f"only {n_z} slice(s) along z; shape from focus needs at least {MIN_SLICES}")
+    if n_z < min_slices:
+        raise InputError(path, f"only {n_z} slice(s) along z; shape from focus needs at least {min_slices}")
 
     # z positions
     if step is not None:
