@@ -116,7 +116,7 @@ def test_calibrate_takes_one_bracket(acquisition, tmp_path):
 
 
 def _one_line_error(r, name: str) -> str:
-    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    lines = r.stderr.splitlines()  # exactly one line: no blank line either (a piped stderr has no progress bar)
     assert r.returncode == 2 and len(lines) == 1 and name in lines[0] and "Traceback" not in r.stderr, r.stderr
     return lines[0]
 
@@ -137,6 +137,9 @@ def test_unwritable_outputs_are_one_line_errors(acquisition, tmp_path):
                     "acq")
     truth = folder / "truth" / "height_um.tiff"
     _one_line_error(run("evaluate", truth, "--truth", truth, "--error-map", blocker / "e.png"), "a_file")
+    line = _one_line_error(run("reconstruct", folder / "manifest.csv", "--out", tmp_path / "o", "--response",
+                               tmp_path / "none.csv"), "none.csv")
+    assert "no such response file" in line and not (tmp_path / "o").exists()
     assert blocker.read_text() == "keep me\n"
 
 
@@ -156,3 +159,22 @@ def test_os_errors_reach_the_user_as_one_line(monkeypatch, capsys, tmp_path):
         cli.main(["info", str(tmp_path)])
     lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
     assert e.value.code == 2 and lines == [f"error: {where}: No space left on device"]
+
+
+@pytest.mark.parametrize("args, word", [
+    (["--width", "8"], "too small"),
+    (["--noise", "-1"], "noise"),
+    (["--magnification", "-2"], "magnification"),
+    (["--drift", "-5"], "drift"),
+])
+def test_simulate_refuses_bad_parameters_in_one_line(tmp_path, capsys, args, word):
+    """Parameters the simulator cannot take end `hdrsff simulate` in one line naming them, exit
+    status 2, nothing written."""
+    from hdrsff import cli
+
+    with pytest.raises(SystemExit) as e:
+        cli.main(["simulate", "dome", "--out", str(tmp_path / "acq"), "--width", "64", "--height", "48",
+                  "--slices", "3"] + args)
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert e.value.code == 2 and len(lines) == 1 and word in lines[0], lines
+    assert not (tmp_path / "acq").exists()

@@ -168,6 +168,47 @@ def test_write_outputs_does_not_clobber_on_failure(cone, tmp_path, monkeypatch):
     assert len(before) > 0
 
 
+@pytest.mark.parametrize("args, word", [
+    (["--interp", "bogus"], "interpolation"),
+    (["--stream", "--interp", "bogus"], "interpolation"),
+    (["--median", "-3"], "--median"),
+    (["--threshold-db", "nan"], "--threshold-db"),
+    (["--response-method", "nope"], "response method"),
+    (["--aggregation", "gauss"], "aggregation"),
+    (["--mesh-format", "xyz"], "--mesh-format"),
+    (["--pixel-size", "inf"], "--pixel-size"),
+    (["--pixel-size", "0"], "--pixel-size"),
+    (["--follow", "--slices", "2"], "--slices"),
+    (["--follow", "--follow-timeout", "0"], "--follow-timeout"),
+])
+def test_cli_refuses_bad_options_before_reading(cone, tmp_path, capsys, monkeypatch, args, word):
+    """An option that could only fail (or mean nothing) once the stack is merged and measured
+    is refused first: one line naming it, exit status 2, the stack not read, nothing written."""
+    from hdrsff import cli
+    from hdrsff import io as hio
+
+    _, man = cone
+    read = []
+    monkeypatch.setattr(hio.Stack, "read", lambda *a, **k: read.append(1))
+    with pytest.raises(SystemExit) as e:
+        cli.main(["reconstruct", str(man), "--out", str(tmp_path / "o"), "-q"] + args)
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert e.value.code == 2 and len(lines) == 1 and word in lines[0], lines
+    assert not read and not (tmp_path / "o").exists()
+    assert cli.MIN_SLICES == hio.MIN_SLICES
+
+
+def test_stream_needs_three_slices(cone):
+    """A stream that ends after two slices (a --follow that timed out) is refused in one line
+    instead of giving a depth map of two slices."""
+    from hdrsff.stream import reconstruct_stream, stack_slices
+
+    _, man = cone
+    two = list(stack_slices(hdrsff.io.load_stack(man)))[:2]
+    with pytest.raises(hdrsff.errors.HdrsffError, match="only 2 slice"):
+        reconstruct_stream(iter(two), source=man)
+
+
 def test_cli_reconstruct_and_errors(cone, tmp_path):
     s, man = cone
     exe = [sys.executable, "-m", "hdrsff"]

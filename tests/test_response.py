@@ -344,8 +344,13 @@ def test_csv_malformed(tmp_path):
     with pytest.raises(InputError, match="appears twice"):
         Response.from_csv(_write(tmp_path, bad))
 
-    with pytest.raises(InputError, match="cannot read"):
+    with pytest.raises(InputError, match="missing.csv: no such response file"):
         Response.from_csv(tmp_path / "missing.csv")
+    with pytest.raises(InputError, match="cannot read the response file"):
+        Response.from_csv(tmp_path)  # a folder
+    (tmp_path / "binary.csv").write_bytes(b"\x89PNG\r\n\x1a\n\xff\xfe\x00")
+    with pytest.raises(InputError, match="not a response CSV"):
+        Response.from_csv(tmp_path / "binary.csv")
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -16,6 +16,8 @@ from rich.markup import escape
 
 from .errors import HdrsffError
 
+MIN_SLICES = 3  # hdrsff.io.MIN_SLICES (the same number; importing io here would load NumPy for `--help`)
+
 app = typer.Typer(
     add_completion=False,
     no_args_is_help=True,
@@ -76,10 +78,21 @@ def reconstruct(
         raise HdrsffError(f"--stream-depth must be running, fast or batch, not {stream_depth!r}")
     if out_dir.exists() and not out_dir.is_dir():
         raise HdrsffError(f"{out_dir}: exists and is not a folder (--out must be a folder)")
+    # the options of the outputs and of --follow, checked before the stack is read (not after the work)
+    if mesh_format not in ("ply", "stl", "obj"):
+        raise HdrsffError(f"--mesh-format must be ply, stl or obj, not {mesh_format!r}")
+    if not 0 < pixel_size < float("inf"):
+        raise HdrsffError(f"--pixel-size must be a positive number of micrometres, got {pixel_size}")
+    if slices is not None and slices < MIN_SLICES:
+        raise HdrsffError(f"--slices must be at least {MIN_SLICES} (shape from focus needs {MIN_SLICES}), got {slices}")
+    if not 0 < follow_timeout < float("inf"):
+        raise HdrsffError(f"--follow-timeout must be a positive number of seconds, got {follow_timeout}")
+    pipeline.check_depth_options(window=window, aggregation=aggregation, interpolation=interpolation, median=median,
+                                 threshold_db=threshold_db, response_method=response_method)
     _preload(report=not no_report, mesh=not no_mesh and mesh_format != "ply")
     with Progress(
         TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-        console=err, transient=True, disable=quiet,
+        console=err, transient=True, disable=quiet or not err.is_terminal,  # no bar (and no blank line) in logs
     ) as bar:
         task = bar.add_task("reading + focus", total=None)
 
@@ -118,10 +131,6 @@ def reconstruct(
                 keep_radiance=save_radiance,
             )
         bar.update(task, description="writing")
-        if mesh_format not in ("ply", "stl", "obj"):
-            raise HdrsffError(f"--mesh-format must be ply, stl or obj, not {mesh_format!r}")
-        if not pixel_size > 0:
-            raise HdrsffError(f"--pixel-size must be positive, got {pixel_size}")
         paths = pipeline.write_outputs(rec, out_dir, save_radiance=save_radiance, save_tonemapped=save_tonemapped,
                                        mesh=not no_mesh, mesh_format=mesh_format, pixel_size_um=pixel_size,
                                        report=not no_report, x3p=x3p)
@@ -222,7 +231,7 @@ def experiment(
     if name != "wlsr":
         settings = experiments.make_settings(size, width, height, slices)
         with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                      console=err, transient=True, disable=quiet) as bar:
+                      console=err, transient=True, disable=quiet or not err.is_terminal) as bar:
             task = bar.add_task(name, total=None)
             res = experiments.run_experiment(
                 name, out_dir, specimens=experiments.parse_list(specimens), seeds=experiments.parse_seeds(seeds),
@@ -343,9 +352,12 @@ def simulate(
         raise HdrsffError(f"{out_dir}: exists and is not a folder")
     if out_dir.exists() and any(out_dir.iterdir()) and not overwrite:  # before the simulation, which takes a while
         raise HdrsffError(f"{out_dir}: folder exists and is not empty (use --overwrite)")
-    acq = sim.simulate(scene, height=height, width=width, n_slices=slices, mode=mode, noise=noise,
-                       colour=colour, seed=seed, drift_px=drift, magnification=magnification,
-                       supersample=supersample, **kw)
+    try:
+        acq = sim.simulate(scene, height=height, width=width, n_slices=slices, mode=mode, noise=noise,
+                           colour=colour, seed=seed, drift_px=drift, magnification=magnification,
+                           supersample=supersample, **kw)
+    except ValueError as e:  # a parameter the simulator cannot take (its message names it)
+        raise HdrsffError(f"simulate {scene}: {e}") from None
     try:
         folder = sim.write_acquisition(acq, out_dir, overwrite=overwrite)
     except OSError as e:

@@ -317,6 +317,29 @@ def load_focus_stack(stack, *, tonemap: str = DEFAULT_TONEMAP, response=None, re
 
 AGGREGATIONS = ("edge", "box")
 
+INTERPOLATIONS = ("gauss", "parabola", "none")
+"""Sub-slice peak interpolations (:func:`hdrsff.focus.depth.interpolate_peak`)."""
+
+
+def check_depth_options(*, window, aggregation, interpolation, median, threshold_db, response_method) -> None:
+    """Refuse, before anything is read, the options of :func:`reconstruct` and
+    :func:`hdrsff.stream.reconstruct_stream` that would fail (or be meaningless) only once the
+    stack has been merged and measured: one line naming the option."""
+    from .response import METHODS as RESPONSE_METHODS
+
+    if window < 1 or window % 2 == 0:
+        raise HdrsffError(f"--window must be a positive odd number of pixels, got {window}")
+    if aggregation not in AGGREGATIONS:
+        raise HdrsffError(f"unknown aggregation {aggregation!r}; choose one of {', '.join(AGGREGATIONS)}")
+    if interpolation not in INTERPOLATIONS:
+        raise HdrsffError(f"unknown interpolation {interpolation!r}; choose one of {', '.join(INTERPOLATIONS)}")
+    if int(median) != median or median < 0:
+        raise HdrsffError(f"--median must be a whole number >= 0, got {median}")
+    if threshold_db is not None and not np.isfinite(threshold_db):
+        raise HdrsffError(f"--threshold-db must be a number of dB, got {threshold_db}")
+    if str(response_method).lower() not in RESPONSE_METHODS:
+        raise HdrsffError(f"unknown response method {response_method!r}; choose one of {', '.join(RESPONSE_METHODS)}")
+
 
 def focus_volume_of(grey: np.ndarray, name: str, window: int, aggregation: str = "edge") -> np.ndarray:
     """The focus volume the pipeline uses: edge-aware aggregation by default, or the operator's box.
@@ -424,8 +447,8 @@ def reconstruct(
         ``save_radiance``); False frees it once it is tone-mapped (one float32 stack less at the
         peak memory; ``hdr.radiance`` is then None).
     """
-    if aggregation not in AGGREGATIONS:
-        raise HdrsffError(f"unknown aggregation {aggregation!r}; choose one of {', '.join(AGGREGATIONS)}")
+    check_depth_options(window=window, aggregation=aggregation, interpolation=interpolation, median=median,
+                        threshold_db=threshold_db, response_method=response_method)
     if method not in METHODS:
         raise HdrsffError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
     try:
@@ -438,8 +461,6 @@ def reconstruct(
         _get_tonemapper(tonemap)
     except KeyError as e:
         raise HdrsffError(str(e.args[0])) from None
-    if window < 1 or window % 2 == 0:
-        raise HdrsffError(f"--window must be a positive odd number of pixels, got {window}")
     progress = progress or _noop_progress
     timer = _Timer()
     response_arg = response

@@ -157,8 +157,11 @@ class Response:
         path = Path(path)
         try:
             text = path.read_text(encoding="utf-8-sig")
-        except (OSError, UnicodeDecodeError) as exc:
-            raise InputError(path, f"cannot read response file ({exc.__class__.__name__}: {exc})") from None
+        except OSError as exc:
+            raise InputError(path, "no such response file" if not path.exists()
+                             else f"cannot read the response file ({exc.strerror or exc})") from None
+        except UnicodeDecodeError:
+            raise InputError(path, "not a response CSV (not text)") from None
         rows = [(i + 1, r) for i, r in enumerate(csv.reader(io.StringIO(text)))]
         rows = [(n, [c.strip() for c in r]) for n, r in rows if any(c.strip() for c in r)]
         if not rows:

@@ -41,6 +41,7 @@ from . import io as hio
 from ._threads import pmap
 from .errors import HdrsffError, InputError
 from .focus.depth import AUTO_HMAX
+from .pipeline import INTERPOLATIONS
 
 __all__ = ["StreamingDepth", "reconstruct_stream", "follow", "stack_slices"]
 
@@ -314,10 +315,6 @@ simulated specimens at 512 x 384 (seeds 0, 1) 3 and 5 slices within 0.01 of each
 docs/performance.md has the running state's figures."""
 
 
-INTERPOLATIONS = ("gauss", "parabola", "none")
-"""Peak interpolations of the running state (:meth:`StreamingDepth.result`)."""
-
-
 @dataclass
 class _Arrived:
     z_um: float
@@ -544,8 +541,7 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
                               _adaptive_threshold, aggregate_slice, fill_unreliable, index_to_z)
     from ._threads import workers
     from .merge import merge_bracket
-    from .pipeline import AGGREGATIONS, Reconstruction, _Timer
-    from .response import METHODS as RESPONSE_METHODS
+    from .pipeline import Reconstruction, _Timer, check_depth_options
     from .response import calibrate
     from .tonemap.local import StreamingLocal
 
@@ -557,20 +553,10 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
         raise HdrsffError(f"streaming: {op.name} is a stack operator (it needs the neighbouring slices); pick another")
     if align_model not in MODELS:
         raise HdrsffError(f"unknown alignment model {align_model!r}; choose one of {', '.join(MODELS)}")
-    if window < 1 or window % 2 == 0:
-        raise HdrsffError(f"--window must be a positive odd number of pixels, got {window}")
     if depth not in STREAM_DEPTHS:
         raise HdrsffError(f"--stream-depth must be one of {', '.join(STREAM_DEPTHS)}, not {depth!r}")
-    if aggregation not in AGGREGATIONS:
-        raise HdrsffError(f"unknown aggregation {aggregation!r}; choose one of {', '.join(AGGREGATIONS)}")
-    if interpolation not in INTERPOLATIONS:
-        raise HdrsffError(f"unknown interpolation {interpolation!r}; choose one of {', '.join(INTERPOLATIONS)}")
-    if int(median) != median or median < 0:
-        raise HdrsffError(f"--median must be a whole number >= 0, got {median}")
-    if threshold_db is not None and not np.isfinite(threshold_db):
-        raise HdrsffError(f"--threshold-db must be a number of dB, got {threshold_db}")
-    if str(response_method).lower() not in RESPONSE_METHODS:
-        raise HdrsffError(f"unknown response method {response_method!r}; choose one of {', '.join(RESPONSE_METHODS)}")
+    check_depth_options(window=window, aggregation=aggregation, interpolation=interpolation, median=median,
+                        threshold_db=threshold_db, response_method=response_method)
     box = aggregation == "box"
     depth_mode = depth  # (``depth`` is the depth map below)
     keep = depth_mode == "batch"
@@ -749,6 +735,8 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
     state.ring.clear()  # the last maps, kept for the next slice's neighbours: no slice comes
     if n == 0:
         raise HdrsffError(f"{source}: no slice arrived")
+    if n < hio.MIN_SLICES:
+        raise HdrsffError(f"{source}: only {n} slice(s) arrived; shape from focus needs at least {hio.MIN_SLICES}")
     P = n
     ref = P // 2
     z = np.array([a.z_um for a in arrived], np.float64)

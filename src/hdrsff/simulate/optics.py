@@ -266,6 +266,10 @@ def drift_affines(n_slices: int, shape, *, drift_px: float = 0.0, magnification:
     to slice-k pixel coordinates, the convention of :func:`warp_affine` and of
     :class:`hdrsff.align.Alignment`.
     """
+    if not (np.isfinite(drift_px) and drift_px >= 0):
+        raise ValueError(f"drift must be a number of pixels >= 0, got {drift_px}")
+    if not (np.isfinite(magnification) and magnification > -1):
+        raise ValueError(f"magnification is a relative change per slice and must be > -1, got {magnification}")
     p = int(n_slices)
     ref = p // 2 if reference is None else int(reference)
     h, w = shape[:2]
