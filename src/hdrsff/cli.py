@@ -28,11 +28,6 @@ err = Console(stderr=True, highlight=False)
 out = Console(highlight=False)
 
 
-def _fail(msg: str, code: int = 2):
-    err.print(f"[bold red]error:[/] {escape(str(msg))}", soft_wrap=True)
-    raise typer.Exit(code)
-
-
 @app.command()
 def reconstruct(
     stack: Path = typer.Argument(..., help="CSV manifest, folder of images, or multi-page TIFF."),
