@@ -1,13 +1,16 @@
-"""The same HDR acquisition given three ways gives the same reconstruction.
+"""The same HDR acquisition given four ways gives the same reconstruction; the CLI's errors.
 
 A simulated bracketed stack is written as (a) the manifest with frames, (b) a folder of TIFF
-files whose exposure times live only in their EXIF ExposureTime tag (``--bracket N``), and
-(c) an OME-TIFF with z and exposure as dimensions.  Lossless formats, so the depth maps must be
-identical (accuracy against the truth is tested in tests/test_hdr_sff.py at a realistic size).
+files whose exposure times live only in their EXIF ExposureTime tag (``--bracket N``),
+(c) an OME-TIFF with z and exposure as dimensions and (d) an OME-Zarr (Zarr v2 and v3).  Lossless
+formats, so the depth maps must be identical (accuracy against the truth is tested in
+tests/test_hdr_sff.py at a realistic size).  Also: ``hdrsff calibrate`` on one bracket, and the
+one-line errors of what the system refuses or a format lacks.
 """
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from fractions import Fraction
@@ -17,6 +20,7 @@ import pytest
 import tifffile
 
 import hdrsff
+from hdrsff import io as hio
 from hdrsff.simulate import simulate, write_acquisition
 
 
@@ -69,6 +73,22 @@ def test_info_reports_the_bracket(acquisition):
     assert info["is_hdr"] and info["n_slices"] == acq.n_slices and info["n_frames"] == acq.n_slices * acq.n_exposures
     np.testing.assert_allclose(info["distinct_exposures_s"], sorted(acq.exposures_s))
     assert info["bit_depth"] == 8 and info["width"] == 128 and info["height"] == 96
+
+
+def test_info_is_json_for_any_path(acquisition, tmp_path):
+    """`hdrsff info` prints JSON that parses back, whatever the path: long (no line wrapping in
+    a string) or with characters that look like markup."""
+    acq, folder = acquisition
+    odd = tmp_path / ("[bold]run " + "x" * 150)
+    odd.mkdir()
+    rows = (folder / "manifest.csv").read_text().splitlines()
+    man = odd / "manifest.csv"
+    man.write_text("\n".join([rows[0]] + [f"{folder / r.split(',', 1)[0]},{r.split(',', 1)[1]}" for r in rows[1:]])
+                   + "\n")
+    r = subprocess.run([sys.executable, "-m", "hdrsff", "info", str(man)], capture_output=True, text=True,
+                       env={**os.environ, "COLUMNS": "80"})
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["source"] == str(man)
 
 
 def test_calibrate_takes_one_bracket(acquisition, tmp_path):
@@ -178,3 +198,87 @@ def test_simulate_refuses_bad_parameters_in_one_line(tmp_path, capsys, args, wor
     lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
     assert e.value.code == 2 and len(lines) == 1 and word in lines[0], lines
     assert not (tmp_path / "acq").exists()
+
+
+def _write_ome_zarr(root, acq, zarr_format: int, *, bf2raw: bool = True, z_unit="micrometer", times: int = 1):
+    """The acquisition as an OME-Zarr image (t, c = exposure, z, y, x): OME-NGFF 0.4 on Zarr v2 or
+    0.5 on Zarr v3, as bioformats2raw lays it out (the image in ``0``, the exposure times in
+    ``OME/METADATA.ome.xml``) or as a bare image group."""
+    import zarr
+
+    data = np.stack([np.stack(acq.frames[p]) for p in range(acq.n_slices)]).transpose(1, 0, 2, 3)[None]
+    data = np.repeat(data, times, axis=0)
+    dz = float(np.diff(acq.z_um).mean())
+    g = zarr.open_group(str(root), mode="w", zarr_format=zarr_format)
+    img = g.create_group("0") if bf2raw else g
+    arr = img.create_array("0", shape=data.shape, dtype=data.dtype, chunks=(1, 1, 1) + data.shape[3:])
+    arr[...] = data
+    z_axis = {"name": "z", "type": "space"} | ({"unit": z_unit} if z_unit else {})
+    ms = [{"version": "0.4" if zarr_format == 2 else "0.5",
+           "axes": [{"name": "t", "type": "time"}, {"name": "c", "type": "channel"}, z_axis,
+                    {"name": "y", "type": "space", "unit": "micrometer"},
+                    {"name": "x", "type": "space", "unit": "micrometer"}],
+           "datasets": [{"path": "0", "coordinateTransformations": [{"type": "scale", "scale": [1, 1, dz, 2, 2]}]}]}]
+    if zarr_format == 2:
+        img.attrs["multiscales"] = ms
+    else:
+        img.attrs["ome"] = {"version": "0.5", "multiscales": ms}
+    if bf2raw:
+        g.attrs["bioformats2raw.layout"] = 3
+        (root / "OME").mkdir()
+        planes = "".join(f'<Plane TheZ="{z}" TheC="{c}" TheT="0" ExposureTime="{acq.exposure(z, c) * 1e3}" '
+                         f'ExposureTimeUnit="ms"/>' for z in range(acq.n_slices) for c in range(acq.n_exposures))
+        (root / "OME" / "METADATA.ome.xml").write_text(
+            '<?xml version="1.0" encoding="UTF-8"?><OME xmlns="http://www.openmicroscopy.org/Schemas/OME/2016-06">'
+            f'<Image ID="Image:0"><Pixels ID="Pixels:0" DimensionOrder="XYZCT" Type="uint8" SizeX="{data.shape[4]}" '
+            f'SizeY="{data.shape[3]}" SizeZ="{acq.n_slices}" SizeC="{acq.n_exposures}" SizeT="1">{planes}'
+            '</Pixels></Image></OME>')
+    return root
+
+
+@pytest.mark.parametrize("zarr_format", [2, 3])
+def test_ome_zarr_matches_the_manifest(acquisition, tmp_path, zarr_format):
+    """The same bracketed acquisition as an OME-Zarr (formats.md's input for large stacks): the
+    exposures from its OME-XML, z from the coordinate transformations' scale and unit, the same
+    pixels read plane by plane, so the same depth map as the manifest's (batch and --stream)."""
+    acq, folder = acquisition
+    root = _write_ome_zarr(tmp_path / "stack.ome.zarr", acq, zarr_format)
+    st = hio.load_stack(root)
+    assert st.kind == "zarr" and st.z_from == "OME-Zarr scale" and st.n_slices == acq.n_slices
+    np.testing.assert_allclose(st.exposures, acq.exposure_table, rtol=1e-9)
+    np.testing.assert_allclose(np.diff(st.z), float(np.diff(acq.z_um).mean()), rtol=1e-12)  # the scale written
+    np.testing.assert_allclose(st.z - st.z[0], acq.z_um - acq.z_um[0], atol=2e-3)  # the stage, to its 1e-3 um
+    np.testing.assert_array_equal(st.read(st.slices[3].frames[2]), acq.frames[3][2])
+    ref = hdrsff.reconstruct(folder / "manifest.csv", focus="SML")
+    via = hdrsff.reconstruct(root, focus="SML")
+    np.testing.assert_allclose(via.depth - via.stack.z[0], ref.depth - float(acq.z_um[0]), atol=1e-3)
+    from hdrsff.stream import reconstruct_stream, stack_slices
+
+    s_ref = reconstruct_stream(stack_slices(hio.load_stack(folder / "manifest.csv")), source=folder)
+    s_via = reconstruct_stream(stack_slices(st), source=root)
+    np.testing.assert_allclose(s_via.depth - st.z[0], s_ref.depth - float(acq.z_um[0]), atol=1e-3)
+
+
+def test_ome_zarr_errors_are_one_line(acquisition, tmp_path):
+    """What an OME-Zarr lacks is said in one line naming it: exposure times for its channels, a
+    length unit on z (then --z-step works), a single time point, the multiscales metadata."""
+    import zarr
+
+    acq, _ = acquisition
+    exe = [sys.executable, "-m", "hdrsff"]
+    info = lambda *a: subprocess.run(exe + ["info"] + [str(x) for x in a], capture_output=True, text=True)  # noqa: E731
+    bare = _write_ome_zarr(tmp_path / "bare.zarr", acq, 2, bf2raw=False)
+    assert "exposure times" in _one_line_error(info(bare), "bare.zarr")
+    no_unit = _write_ome_zarr(tmp_path / "no_unit.zarr", acq, 3, z_unit=None)
+    assert "--z-step" in _one_line_error(info(no_unit), "no_unit.zarr")
+    r = info(no_unit, "--z-step", 2.5)
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["z_um"]["step"] == pytest.approx(2.5)
+    movie = _write_ome_zarr(tmp_path / "movie.zarr", acq, 2, times=2)
+    assert "time points" in _one_line_error(info(movie), "movie.zarr")
+    zarr.open_group(str(tmp_path / "plain.zarr"), mode="w", zarr_format=3).create_array("a", shape=(3, 8, 8),
+                                                                                       dtype="uint8")
+    assert "multiscales" in _one_line_error(info(tmp_path / "plain.zarr"), "plain.zarr")
+    r = subprocess.run(exe + ["reconstruct", str(bare), "--out", str(tmp_path / "o"), "--follow"], capture_output=True,
+                       text=True)
+    assert "--stream" in _one_line_error(r, "bare.zarr") and not (tmp_path / "o").exists()

@@ -195,7 +195,7 @@ def info(
     if bracket != 1:
         kw["bracket"] = bracket
     st = hio.load_stack(stack, z_step=z_step, **kw)
-    out.print(json.dumps(st.summary(), indent=2, default=str))
+    out.print(json.dumps(st.summary(), indent=2, default=str), markup=False, highlight=False, soft_wrap=True)
 
 
 @app.command()

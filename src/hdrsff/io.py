@@ -58,6 +58,8 @@ __all__ = [
     "read_folder",
     "read_tiff_stack",
     "read_image",
+    "read_zarr_stack",
+    "is_zarr",
     "to_gray",
     "to_float",
     "atomic_path",
@@ -141,7 +143,7 @@ class Stack:
 
     ``slices`` are sorted by z (increasing); every frame has the same ``height`` x ``width``,
     ``channels`` (1 grey, 3 RGB) and ``dtype`` (uint8, uint16, or float32 for float TIFF).
-    ``kind`` is ``"manifest"``, ``"folder"`` or ``"tiff"``; ``z_from`` says where the z
+    ``kind`` is ``"manifest"``, ``"folder"``, ``"tiff"`` or ``"zarr"``; ``z_from`` says where the z
     positions came from.  A stack built from a multi-page TIFF keeps the file open for fast page
     access: use it as a context manager or call :meth:`close` (it is also closed when collected).
     """
@@ -305,11 +307,12 @@ class Stack:
     def __exit__(self, *exc):
         self.close()
 
-    def _tiff_source(self, path: Path) -> _TiffSource:
+    def _tiff_source(self, path: Path):
+        """The open container (multi-page TIFF, or OME-Zarr image) that ``path``'s frames are planes of."""
         with self._tiffs_lock:
             src = self._tiffs.get(path)
             if src is None:
-                src = self._tiffs[path] = _TiffSource(path)
+                src = self._tiffs[path] = _ZarrSource(path) if self.kind == "zarr" else _TiffSource(path)
             return src
 
     def _frame_error(self, frame: Frame, problem: str) -> InputError:
@@ -317,7 +320,7 @@ class Stack:
             name = _rel(frame.source, Path(self.source).parent)
             return InputError(self.source, f"image '{name}' {problem}", row=frame.row)
         if frame.page is not None:
-            return InputError(frame.source, f"page {frame.page} {problem}")
+            return InputError(frame.source, f"{'plane' if self.kind == 'zarr' else 'page'} {frame.page} {problem}")
         return InputError(frame.source, problem)
 
 
@@ -332,7 +335,8 @@ def load_stack(path, *, z_step=None, z_start: float = 0.0, bracket: int = 1, pat
     ----------
     path : str or Path
         ``*.csv`` -> :func:`read_manifest`; a folder -> its ``manifest.csv`` if it has one, else
-        :func:`read_folder`; ``*.tif`` / ``*.tiff`` -> :func:`read_tiff_stack`.
+        :func:`read_zarr_stack` if it is an OME-Zarr (:func:`is_zarr`), else :func:`read_folder`;
+        ``*.tif`` / ``*.tiff`` -> :func:`read_tiff_stack`.
     z_step : float, optional
         Stage step between slices in micrometres, for a folder (required) or a TIFF (required
         unless its OME / ImageJ metadata gives the z spacing).  Giving it for a manifest, which
@@ -356,6 +360,10 @@ def load_stack(path, *, z_step=None, z_start: float = 0.0, bracket: int = 1, pat
         raise InputError(p, "no such file or folder")
     if p.is_dir():
         manifest = p / "manifest.csv"
+        if not manifest.is_file() and is_zarr(p):
+            if folder_only:
+                raise InputError(p, "bracket and pattern apply only to a folder of images, not to an OME-Zarr")
+            return read_zarr_stack(p, z_step, z_start, min_slices=min_slices)
         if manifest.is_file():
             _no_step_for_manifest(manifest, z_step, z_start)
             if folder_only:
@@ -855,6 +863,171 @@ def _ome_metadata(xml_text, n_z, n_c, z_axis, meta):
         meta["exposure"] = exposure
     if all(position):
         meta["position_z"] = np.array([np.mean(p) for p in position], dtype=np.float64)
+
+
+# --------------------------------------------------------------------------------------------
+# OME-Zarr
+# --------------------------------------------------------------------------------------------
+_ZARR_MARKERS = (".zattrs", ".zgroup", "zarr.json")
+
+
+def is_zarr(path) -> bool:
+    """Whether the folder ``path`` is a Zarr group (OME-Zarr / OME-NGFF: v2 ``.zattrs`` or
+    ``.zgroup``, v3 ``zarr.json``)."""
+    p = Path(path)
+    return p.is_dir() and any((p / m).is_file() for m in _ZARR_MARKERS)
+
+
+@dataclass(frozen=True)
+class _ZarrLayout:
+    image: object  # the zarr array of the full-resolution level
+    axes: tuple  # its axis names, lower case ("t", "c", "z", "y", "x")
+    n_z: int
+    n_c: int
+    step_um: float | None  # the z scale in micrometres, when its unit is a length
+    ome_xml: str | None  # OME/METADATA.ome.xml of a bioformats2raw layout (exposure times, z positions)
+    dataset: str  # the level's path inside the store, for messages
+
+
+def _zarr_layout(path: Path) -> _ZarrLayout:
+    """Open an OME-Zarr image (the group holding ``multiscales``, or a bioformats2raw root whose
+    first image is ``0``) and interpret its first (full-resolution) level; raise _ImageError."""
+    try:
+        import zarr
+    except ImportError:  # pragma: no cover - a dependency; kept for a clear message
+        raise _ImageError("is an OME-Zarr, and reading it needs the zarr package (pip install zarr)") from None
+    try:
+        root = zarr.open_group(str(path), mode="r")
+        attrs = dict(root.attrs)
+        ome = attrs.get("ome", attrs)  # OME-Zarr 0.5 (Zarr v3) nests its metadata under "ome"
+        group, where = root, path
+        if "multiscales" not in ome and ("bioformats2raw.layout" in ome or "0" in root):
+            group, where = root["0"], path / "0"
+            attrs = dict(group.attrs)
+            ome = attrs.get("ome", attrs)
+    except _ImageError:
+        raise
+    except Exception as err:
+        raise _ImageError(f"cannot be opened as OME-Zarr ({_short(err)})") from None
+    ms = ome.get("multiscales")
+    if not ms or not isinstance(ms, list) or not ms[0].get("datasets"):
+        raise _ImageError("is a Zarr group without OME-Zarr multiscales metadata (axes and datasets)")
+    m = ms[0]
+    raw_axes = m.get("axes") or []
+    names = tuple(str(a.get("name") if isinstance(a, dict) else a).lower() for a in raw_axes)
+    units = [a.get("unit") if isinstance(a, dict) else None for a in raw_axes]
+    ds = m["datasets"][0]
+    try:
+        image = group[ds["path"]]
+    except Exception as err:
+        raise _ImageError(f"has no array {ds.get('path')!r} for its first level ({_short(err)})") from None
+    shape = tuple(int(n) for n in image.shape)
+    if len(names) != len(shape):
+        raise _ImageError(f"has axes {list(names)} for an array of {len(shape)} dimensions")
+    unknown = [a for a in names if a not in ("t", "c", "z", "y", "x")]
+    if unknown or "y" not in names or "x" not in names or len(set(names)) != len(names):
+        raise _ImageError(f"has axes {list(names)}; hdrsff reads t, c, z, y, x (z the focal axis, c exposures)")
+    size = dict(zip(names, shape))
+    if size.get("t", 1) > 1:
+        raise _ImageError(f"has {size['t']} time points; a focal stack is one (z along 'z')")
+    scale = [1.0] * len(shape)
+    for tr in list(ds.get("coordinateTransformations") or []) + list(m.get("coordinateTransformations") or []):
+        if tr.get("type") == "scale" and len(tr.get("scale", [])) == len(shape):
+            scale = [a * float(b) for a, b in zip(scale, tr["scale"])]
+    step = None
+    if "z" in names:
+        k = names.index("z")
+        unit = _LENGTH_UM.get(str(units[k]).strip().lower()) if units[k] else None
+        if unit is not None and math.isfinite(scale[k]) and scale[k] != 0:
+            step = scale[k] * unit
+    xml = None
+    for cand in (where / "OME" / "METADATA.ome.xml", where.parent / "OME" / "METADATA.ome.xml"):
+        if cand.is_file():
+            xml = cand.read_text(encoding="utf-8", errors="replace")
+            break
+    return _ZarrLayout(image, names, size.get("z", 1), size.get("c", 1), step, xml,
+                       str(Path(where.relative_to(path)) / ds["path"]) if where != path else str(ds["path"]))
+
+
+def read_zarr_stack(path, z_step=None, z_start: float = 0.0, *, min_slices: int = MIN_SLICES) -> Stack:
+    """Read an OME-Zarr image (OME-NGFF 0.4 on Zarr v2, or 0.5 on Zarr v3) as a focal stack.
+
+    The full-resolution level (the first dataset of the first ``multiscales``) is used, read plane
+    by plane as the pipeline asks (chunked, never whole: with ``--stream`` a stack larger than the
+    memory is measured slice by slice).  Axes by name: ``z`` the focal axis, ``c`` the
+    **exposures** of a bracket (as in :func:`read_tiff_stack`: they need exposure times, from
+    the OME-XML ``Plane@ExposureTime`` that bioformats2raw writes to ``OME/METADATA.ome.xml``),
+    ``t`` of size 1, ``y`` and ``x``.  A bioformats2raw root (``bioformats2raw.layout``) is read
+    through its first image, ``0``.
+
+    z positions, by priority: ``z_start + k * z_step`` when ``z_step`` is given; else the
+    OME-XML planes' ``PositionZ``; else ``z_start + k * scale_z`` with the z scale of the
+    coordinate transformations in its axis unit (converted to micrometres).  Without a length unit
+    on z the step is **required** (InputError).
+    """
+    path = Path(path)
+    if not path.is_dir():
+        raise InputError(path, "no such folder" if not path.exists() else "is not an OME-Zarr folder")
+    z_start = _check_start(path, z_start)
+    step = None if z_step is None else _check_step(path, z_step, "")
+    try:
+        lay = _zarr_layout(path)
+        dtype = _supported_dtype(lay.image.dtype)
+    except _ImageError as err:
+        raise InputError(path, str(err)) from None
+    if lay.n_z < min_slices:
+        raise InputError(path, f"only {lay.n_z} slice(s) along z; shape from focus needs at least {min_slices}")
+    meta = {"position_z": None, "step": None, "step_from": None, "exposure": None}
+    if lay.ome_xml:
+        _ome_metadata(lay.ome_xml, lay.n_z, lay.n_c, "Z", meta)
+    if step is not None:
+        z, z_from = z_start + step * np.arange(lay.n_z), "z_step"
+    elif meta["position_z"] is not None:
+        z, z_from = meta["position_z"], "OME PositionZ"
+    elif lay.step_um is not None:
+        z, z_from = z_start + lay.step_um * np.arange(lay.n_z), "OME-Zarr scale"
+    else:
+        raise InputError(path, "its z axis has no length unit: give the stage step between slices with --z-step UM")
+    exposures = meta["exposure"]
+    if lay.n_c > 1 and exposures is None:
+        raise InputError(path, f"has {lay.n_c} channels (c axis) but no exposure times for them: hdrsff reads an "
+                               f"OME-Zarr's channels as an exposure bracket, which needs OME/METADATA.ome.xml with "
+                               f"Plane ExposureTime")
+    items = []
+    for iz in range(lay.n_z):
+        for ic in range(lay.n_c):
+            e = None if exposures is None else exposures[iz][ic]
+            name = f"plane (z index {iz}" + (f", channel {ic})" if lay.n_c > 1 else ")")
+            items.append((None, name, Frame(source=path, page=iz * lay.n_c + ic, row=None, z_um=float(z[iz]),
+                                            exposure_s=e)))
+    if len({round(it[2].z_um, _Z_DECIMALS) for it in items}) < lay.n_z:
+        raise InputError(path, "two z indices have the same z position")
+    slices = _group_slices(path, items, what=lambda line, name: name)
+    size = dict(zip(lay.axes, lay.image.shape))
+    stack = Stack(source=path, slices=slices, height=int(size["y"]), width=int(size["x"]), channels=1, dtype=dtype,
+                  kind="zarr", z_from=z_from)
+    stack._tiffs[path] = _ZarrSource(path, lay)
+    return stack
+
+
+class _ZarrSource:
+    """An OME-Zarr image's full-resolution level, read one (z, c) plane at a time (thread-safe reads)."""
+
+    def __init__(self, path: Path, layout: _ZarrLayout | None = None):
+        self.layout = layout or _zarr_layout(path)
+
+    def read(self, index: int) -> np.ndarray:
+        lay = self.layout
+        iz, ic = divmod(int(index), lay.n_c)
+        at = {"t": 0, "z": iz, "c": ic, "y": slice(None), "x": slice(None)}
+        try:
+            arr = np.asarray(lay.image[tuple(at[a] for a in lay.axes)])
+        except Exception as err:
+            raise _ImageError(f"cannot be read from {lay.dataset} ({_short(err)})") from None
+        return np.ascontiguousarray(arr if arr.dtype.kind != "f" else arr.astype(np.float32))
+
+    def close(self):
+        pass
 
 
 # --------------------------------------------------------------------------------------------

@@ -343,6 +343,8 @@ def follow(source, *, z_step: float | None = None, bracket: int = 1, pattern: st
     :class:`hdrsff.errors.HdrsffError` (one line) for a malformed row or an unreadable image.
     """
     src = Path(source)
+    if hio.is_zarr(src):
+        raise HdrsffError(f"{src}: an OME-Zarr is not followed as it is written; read it with --stream")
     seen = 0  # slices yielded
     idle_since = time.monotonic()
     sizes: dict[Path, int] = {}
