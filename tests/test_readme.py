@@ -33,7 +33,8 @@ def test_stage_by_stage_example_matches_reconstruct(tmp_path, monkeypatch):
     assert np.isfinite(depth).all() and 0 <= aif.min() and aif.max() <= 1
     dz = float(np.diff(acq.z_um).mean())
     rmse = lambda d: float(np.sqrt(np.mean((d - truth) ** 2))) / dz  # noqa: E731
-    ref = rmse(hdrsff.reconstruct(folder / "manifest.csv").depth)
+    # the example does not align: compare with the pipeline on the same terms (a still stack)
+    ref = rmse(hdrsff.reconstruct(folder / "manifest.csv", align=False).depth)
     got = rmse(depth)
     print(f"README stages {got:.3f} z-steps, reconstruct {ref:.3f}")
     assert got <= 1.1 * ref + 0.02
