@@ -282,3 +282,48 @@ def test_ome_zarr_errors_are_one_line(acquisition, tmp_path):
     r = subprocess.run(exe + ["reconstruct", str(bare), "--out", str(tmp_path / "o"), "--follow"], capture_output=True,
                        text=True)
     assert "--stream" in _one_line_error(r, "bare.zarr") and not (tmp_path / "o").exists()
+
+
+def test_pixel_size_from_the_metadata(acquisition, tmp_path):
+    """The pixel size on the specimen comes from the file where it says so (OME PhysicalSizeX/Y,
+    ImageJ resolution, OME-Zarr x/y scale), puts micrometres into the mesh and the summary, and
+    --pixel-size overrides it; anisotropic pixels, or none given, leave the default of 1 um."""
+    import trimesh
+
+    acq, _ = acquisition
+    data = np.stack([np.stack(acq.frames[p]) for p in range(acq.n_slices)])
+    times = {"Plane": {"ExposureTime": [acq.exposure(p, q) for p in range(acq.n_slices) for q in range(acq.n_exposures)],
+                       "ExposureTimeUnit": ["s"] * data.shape[0] * data.shape[1]}}
+    dz = float(np.diff(acq.z_um).mean())
+
+    def ome(name, px, py, unit="µm"):
+        f = tmp_path / name
+        tifffile.imwrite(f, data, metadata={"axes": "ZCYX", "PhysicalSizeZ": dz, "PhysicalSizeX": px,
+                                            "PhysicalSizeXUnit": unit, "PhysicalSizeY": py, "PhysicalSizeYUnit": unit,
+                                            **times})
+        return f
+
+    st = hio.load_stack(ome("a.ome.tif", 2.5, 2.5))
+    assert st.pixel_size_um == pytest.approx(2.5) and st.pixel_size_from == "OME PhysicalSizeX"
+    assert hio.load_stack(ome("nm.ome.tif", 500, 500, "nm")).pixel_size_um == pytest.approx(0.5)
+    assert hio.load_stack(ome("aniso.ome.tif", 2.5, 3.0)).pixel_size_um is None
+    grey = data[:, 0]  # an ImageJ hyperstack: 0.8 um pixels as 1.25 pixels per micron
+    tifffile.imwrite(tmp_path / "ij.tif", grey, imagej=True, resolution=(1.25, 1.25),
+                     metadata={"spacing": dz, "unit": "micron", "axes": "ZYX"})
+    st = hio.load_stack(tmp_path / "ij.tif")
+    assert st.pixel_size_um == pytest.approx(0.8) and st.pixel_size_from == "ImageJ resolution"
+    assert hio.load_stack(_write_ome_zarr(tmp_path / "s.zarr", acq, 3)).pixel_size_um == pytest.approx(2.0)
+
+    exe = [sys.executable, "-m", "hdrsff", "reconstruct", str(tmp_path / "a.ome.tif"), "--no-report", "-q"]
+    extent = {}
+    for extra, px, src in [([], 2.5, "OME PhysicalSizeX"), (["--pixel-size", "1.5"], 1.5, "given"),
+                           (["--pixel-size", "1"], 1.0, "given")]:
+        out = tmp_path / f"out{px}"
+        r = subprocess.run(exe + ["--out", str(out)] + extra, capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr
+        params = json.loads((out / "summary.json").read_text())["parameters"]
+        assert params["pixel_size_um"] == pytest.approx(px) and params["pixel_size_from"] == src
+        v = trimesh.load(out / "surface.ply").vertices
+        extent[px] = np.ptp(v[:, :2], axis=0)  # the specimen's (masked) extent in x and y, micrometres
+    np.testing.assert_allclose(extent[2.5], 2.5 * extent[1.0], rtol=1e-5)
+    np.testing.assert_allclose(extent[1.5], 1.5 * extent[1.0], rtol=1e-5)

@@ -52,7 +52,7 @@ def reconstruct(
     response_method: str = typer.Option("debevec", "--response-method", help="debevec | robertson | mitsunaga."),
     save_radiance: bool = typer.Option(False, "--save-radiance", help="Also write the merged radiance (HDR input)."),
     save_tonemapped: bool = typer.Option(False, "--save-tonemapped", help="Also write the 8-bit tone-mapped slices."),
-    pixel_size: float = typer.Option(1.0, "--pixel-size", help="Pixel size in micrometres (mesh, x3p, report)."),
+    pixel_size: Optional[float] = typer.Option(None, "--pixel-size", help="Pixel size on the specimen in micrometres (mesh, x3p, report); default: the stack's metadata (OME PhysicalSizeX, ImageJ resolution, OME-Zarr scale), else 1."),
     mesh_format: str = typer.Option("ply", "--mesh-format", help="Surface mesh format: ply | stl | obj."),
     no_mesh: bool = typer.Option(False, "--no-mesh", help="Do not write the surface mesh."),
     x3p: bool = typer.Option(False, "--x3p", help="Also write surface.x3p (ISO 5436-2) for metrology software."),
@@ -76,7 +76,7 @@ def reconstruct(
     # the options of the outputs and of --follow, checked before the stack is read (not after the work)
     if mesh_format not in ("ply", "stl", "obj"):
         raise HdrsffError(f"--mesh-format must be ply, stl or obj, not {mesh_format!r}")
-    if not 0 < pixel_size < float("inf"):
+    if pixel_size is not None and not 0 < pixel_size < float("inf"):
         raise HdrsffError(f"--pixel-size must be a positive number of micrometres, got {pixel_size}")
     if slices is not None and slices < MIN_SLICES:
         raise HdrsffError(f"--slices must be at least {MIN_SLICES} (shape from focus needs {MIN_SLICES}), got {slices}")
@@ -109,13 +109,16 @@ def reconstruct(
                 kw = {"pattern": glob} if glob else {}
                 if bracket != 1:
                     kw["bracket"] = bracket
-                src = streaming.stack_slices(hio.load_stack(stack, z_step=z_step, **kw))
+                loaded = hio.load_stack(stack, z_step=z_step, **kw)
+                src = streaming.stack_slices(loaded)
             rec = streaming.reconstruct_stream(src, focus=focus, window=window, response=resp, align=align,
                                                align_model=align_model, progress=progress, source=stack,
                                                depth=stream_depth, aggregation=aggregation,
                                                interpolation=interpolation, median=median,
                                                threshold_db=threshold_db, segment=segment,
                                                response_method=response_method)
+            if not follow:  # the input's pixel size, for the outputs
+                rec.stack.pixel_size_um, rec.stack.pixel_size_from = loaded.pixel_size_um, loaded.pixel_size_from
         else:
             rec = pipeline.reconstruct(
                 stack, focus=focus, window=window, method=method, aggregation=aggregation,

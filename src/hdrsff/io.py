@@ -156,6 +156,8 @@ class Stack:
     dtype: np.dtype
     kind: str = "manifest"
     z_from: str = "manifest"
+    pixel_size_um: float | None = None  # on the specimen, where the file's metadata gives it (square pixels)
+    pixel_size_from: str | None = None
     _tiffs: dict = field(default_factory=dict, init=False, repr=False, compare=False)
     _tiffs_lock: threading.Lock = field(default_factory=threading.Lock, init=False, repr=False, compare=False)
 
@@ -283,6 +285,8 @@ class Stack:
             "width": self.width,
             "channels": self.channels,
             "bit_depth": _BIT_DEPTH.get(self.dtype, self.dtype.itemsize * 8),
+            "pixel_size_um": self.pixel_size_um,
+            "pixel_size_from": self.pixel_size_from,
             "dtype": self.dtype.name,
             "reference_index": self.reference_index,
         }
@@ -765,7 +769,26 @@ def read_tiff_stack(path, z_step=None, z_start: float = 0.0, *, min_slices: int 
         raise InputError(path, "two z indices have the same z position")
     slices = _group_slices(path, items, what=lambda line, name: name)
     return Stack(source=path, slices=slices, height=height, width=width, channels=channels, dtype=dtype,
-                 kind="tiff", z_from=z_from)
+                 kind="tiff", z_from=z_from, pixel_size_um=meta["pixel"], pixel_size_from=meta["pixel_from"])
+
+
+def _square_pixel(x_um, y_um, scale: float = 1.0) -> float | None:
+    """The pixel size (um) when x and y give the same positive size (within 1 %), else None: the
+    mesh has one pixel size, and a guess for anisotropic pixels would put wrong micrometres in it."""
+    if x_um is None or y_um is None or not (x_um > 0 and y_um > 0):
+        return None
+    if abs(x_um - y_um) > 0.01 * max(x_um, y_um):
+        return None
+    return float(0.5 * (x_um + y_um) * scale)
+
+
+def _per_unit(tag) -> float | None:
+    """Units per pixel from a TIFF X/YResolution tag (pixels per unit, a rational), else None."""
+    try:
+        num, den = tag.value
+        return float(den) / float(num) if num else None
+    except (AttributeError, TypeError, ValueError):
+        return None
 
 
 def _tiff_layout(path, tif):
@@ -813,16 +836,22 @@ def _tiff_layout(path, tif):
         ic = int(idx[c_axis]) if c_axis else 0
         page_index[iz][ic] = int(page.index)
 
-    meta = {"z_axis": z_axis, "c_axis": c_axis, "position_z": None, "step": None, "step_from": None, "exposure": None}
+    meta = {"z_axis": z_axis, "c_axis": c_axis, "position_z": None, "step": None, "step_from": None, "exposure": None,
+            "pixel": None, "pixel_from": None}
     if tif.is_ome and tif.ome_metadata:
         _ome_metadata(tif.ome_metadata, n_z, n_c, z_axis, meta)
-    if meta["step"] is None and tif.is_imagej:
+    if tif.is_imagej:
         ij = tif.imagej_metadata or {}
         spacing, unit = ij.get("spacing"), str(ij.get("unit", "")).strip().lower()
         scale = _LENGTH_UM.get(unit)
-        if spacing is not None and scale is not None and math.isfinite(float(spacing)) and float(spacing) != 0:
+        if meta["step"] is None and spacing is not None and scale is not None and math.isfinite(float(spacing)) \
+                and float(spacing) != 0:
             meta["step"] = float(spacing) * scale
             meta["step_from"] = "ImageJ spacing"
+        if meta["pixel"] is None and scale is not None:  # ImageJ: XResolution = pixels per unit
+            meta["pixel"] = _square_pixel(*(_per_unit(key.tags.get(t)) for t in ("XResolution", "YResolution")),
+                                          scale)
+            meta["pixel_from"] = "ImageJ resolution" if meta["pixel"] else None
     return axes, shape, page_index, height, width, channels, dtype, meta
 
 
@@ -834,6 +863,13 @@ def _ome_metadata(xml_text, n_z, n_c, z_axis, meta):
     pixels = next((el for el in root.iter() if el.tag.rsplit("}", 1)[-1] == "Pixels"), None)
     if pixels is None:
         return
+    def length(name):
+        v, u = pixels.get(f"PhysicalSize{name}"), _LENGTH_UM.get(pixels.get(f"PhysicalSize{name}Unit", "µm").strip().lower())
+        return float(v) * u if v is not None and u is not None and _is_number(v) and math.isfinite(float(v)) else None
+
+    if meta.get("pixel") is None:
+        meta["pixel"] = _square_pixel(length("X"), length("Y"))
+        meta["pixel_from"] = "OME PhysicalSizeX" if meta["pixel"] else None
     size = pixels.get("PhysicalSizeZ")
     unit = _LENGTH_UM.get(pixels.get("PhysicalSizeZUnit", "µm").strip().lower())
     if size is not None and unit is not None and _is_number(size) and math.isfinite(float(size)) and float(size) != 0:
@@ -885,6 +921,7 @@ class _ZarrLayout:
     n_z: int
     n_c: int
     step_um: float | None  # the z scale in micrometres, when its unit is a length
+    pixel_um: float | None  # the y and x scale in micrometres, when equal and in a length unit
     ome_xml: str | None  # OME/METADATA.ome.xml of a bioformats2raw layout (exposure times, z positions)
     dataset: str  # the level's path inside the store, for messages
 
@@ -934,18 +971,19 @@ def _zarr_layout(path: Path) -> _ZarrLayout:
     for tr in list(ds.get("coordinateTransformations") or []) + list(m.get("coordinateTransformations") or []):
         if tr.get("type") == "scale" and len(tr.get("scale", [])) == len(shape):
             scale = [a * float(b) for a, b in zip(scale, tr["scale"])]
-    step = None
-    if "z" in names:
-        k = names.index("z")
+    def length(axis):
+        k = names.index(axis)
         unit = _LENGTH_UM.get(str(units[k]).strip().lower()) if units[k] else None
-        if unit is not None and math.isfinite(scale[k]) and scale[k] != 0:
-            step = scale[k] * unit
+        return scale[k] * unit if unit is not None and math.isfinite(scale[k]) and scale[k] != 0 else None
+
+    step = length("z") if "z" in names else None
+    pixel = _square_pixel(length("x"), length("y"))
     xml = None
     for cand in (where / "OME" / "METADATA.ome.xml", where.parent / "OME" / "METADATA.ome.xml"):
         if cand.is_file():
             xml = cand.read_text(encoding="utf-8", errors="replace")
             break
-    return _ZarrLayout(image, names, size.get("z", 1), size.get("c", 1), step, xml,
+    return _ZarrLayout(image, names, size.get("z", 1), size.get("c", 1), step, pixel, xml,
                        str(Path(where.relative_to(path)) / ds["path"]) if where != path else str(ds["path"]))
 
 
@@ -977,9 +1015,11 @@ def read_zarr_stack(path, z_step=None, z_start: float = 0.0, *, min_slices: int 
         raise InputError(path, str(err)) from None
     if lay.n_z < min_slices:
         raise InputError(path, f"only {lay.n_z} slice(s) along z; shape from focus needs at least {min_slices}")
-    meta = {"position_z": None, "step": None, "step_from": None, "exposure": None}
+    meta = {"position_z": None, "step": None, "step_from": None, "exposure": None, "pixel": None, "pixel_from": None}
     if lay.ome_xml:
         _ome_metadata(lay.ome_xml, lay.n_z, lay.n_c, "Z", meta)
+    if meta["pixel"] is None and lay.pixel_um is not None:
+        meta["pixel"], meta["pixel_from"] = lay.pixel_um, "OME-Zarr scale"
     if step is not None:
         z, z_from = z_start + step * np.arange(lay.n_z), "z_step"
     elif meta["position_z"] is not None:
@@ -1005,7 +1045,7 @@ def read_zarr_stack(path, z_step=None, z_start: float = 0.0, *, min_slices: int 
     slices = _group_slices(path, items, what=lambda line, name: name)
     size = dict(zip(lay.axes, lay.image.shape))
     stack = Stack(source=path, slices=slices, height=int(size["y"]), width=int(size["x"]), channels=1, dtype=dtype,
-                  kind="zarr", z_from=z_from)
+                  kind="zarr", z_from=z_from, pixel_size_um=meta["pixel"], pixel_size_from=meta["pixel_from"])
     stack._tiffs[path] = _ZarrSource(path, lay)
     return stack
 

@@ -699,7 +699,7 @@ MESH_FACES = 2_000_000
 
 def write_outputs(rec: Reconstruction, out_dir, *, save_radiance: bool = False,
                   save_tonemapped: bool = False, mesh: bool = True, mesh_format: str = "ply",
-                  pixel_size_um: float = 1.0, report: bool = True, x3p: bool = False,
+                  pixel_size_um: float | None = None, report: bool = True, x3p: bool = False,
                   max_faces: int | None = MESH_FACES) -> dict[str, Path]:
     """Write the reconstruction outputs of ``formats.md`` into ``out_dir``.
 
@@ -710,7 +710,9 @@ def write_outputs(rec: Reconstruction, out_dir, *, save_radiance: bool = False,
     (``tonemapped/slice_NNN.png``).  ``mesh`` writes ``surface.<mesh_format>`` (ply, stl or obj;
     x, y, z in micrometres with ``pixel_size_um`` per pixel, coloured by the all-in-focus image,
     background masked out), ``x3p`` writes ``surface.x3p`` (ISO 5436-2) and ``report`` the
-    self-contained ``report.html``.  Returns the paths written.
+    self-contained ``report.html``.  ``pixel_size_um`` None: the stack's own (its metadata:
+    :attr:`hdrsff.io.Stack.pixel_size_um`), else 1; ``params`` records it and where it came from.
+    Returns the paths written.
     """
     out = Path(out_dir)
     try:
@@ -732,7 +734,15 @@ def write_outputs(rec: Reconstruction, out_dir, *, save_radiance: bool = False,
         from ._threads import workers
         from .surface import write_height_tiff
 
-        rec.params["pixel_size_um"] = float(pixel_size_um)
+        if pixel_size_um is not None:
+            rec.params["pixel_size_from"] = "given"
+        elif getattr(rec.stack, "pixel_size_um", None):
+            pixel_size_um = rec.stack.pixel_size_um
+            rec.params["pixel_size_from"] = rec.stack.pixel_size_from
+        else:
+            pixel_size_um = 1.0
+            rec.params["pixel_size_from"] = "default (1 um: the stack's metadata gives none)"
+        rec.params["pixel_size_um"] = pixel_size_um = float(pixel_size_um)
 
         def write_mesh_file():
             from .surface import mesh_arrays, write_mesh, write_surface_ply
