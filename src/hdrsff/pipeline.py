@@ -321,6 +321,43 @@ INTERPOLATIONS = ("gauss", "parabola", "none")
 """Sub-slice peak interpolations (:func:`hdrsff.focus.depth.interpolate_peak`)."""
 
 
+def batch_memory_bytes(stack: "hio.Stack") -> int:
+    """The peak memory (bytes) that :func:`reconstruct` is expected to take on ``stack``.
+
+    ``2.7e8 + V * (12 + E * C + 8 [colour])`` for ``V`` voxels (slices x pixels), ``E`` exposures
+    per slice and ``C`` channels: the brackets are held until merged (``E C`` bytes a voxel), then
+    the radiance, the display and focus images and the focus volume (float32).  Measured as the
+    maximum RSS of ``hdrsff reconstruct`` (eighth session): 463 MB at 1024 x 768 x 14 x 5 grey,
+    672 MB at x 30, 1.32 GB at 1632 x 1224 x 30 x 5, 656 MB at 1024 x 768 x 14 x 5 RGB; the formula
+    gives 457 MB, 671 MB, 1.29 GB and 655 MB.
+    """
+    voxels = stack.n_slices * stack.height * stack.width
+    exposures = max((len(s.frames) for s in stack.slices), default=1)
+    per_voxel = 12 + exposures * stack.channels + (8 if stack.channels > 1 else 0)
+    return int(2.7e8 + voxels * per_voxel)
+
+
+def _available_memory() -> int | None:
+    """Memory the system can give (MemAvailable + SwapFree, bytes), or None where it cannot say."""
+    try:
+        with open("/proc/meminfo") as fh:
+            info = {line.split(":")[0]: int(line.split()[1]) * 1024 for line in fh if line.split()[1:2]}
+        return info["MemAvailable"] + info.get("SwapFree", 0)
+    except (OSError, KeyError, ValueError, IndexError):
+        return None
+
+
+def _check_memory(stack: "hio.Stack") -> None:
+    """Refuse, before any work, a stack whose batch reconstruction cannot fit in memory (it would
+    be killed by the system after minutes, without a word): the stream's memory does not grow
+    with the number of slices."""
+    need, have = batch_memory_bytes(stack), _available_memory()
+    if have is not None and need > have:
+        raise HdrsffError(f"{stack.source}: reconstructing {stack.n_slices} slices of {stack.width} x {stack.height} "
+                          f"at once needs about {need / 1e9:.1f} GB and {have / 1e9:.1f} GB is available: use "
+                          f"--stream (hdrsff.stream.reconstruct_stream), whose memory does not grow with the slices")
+
+
 def check_depth_options(*, window, aggregation, interpolation, median, threshold_db, response_method) -> None:
     """Refuse, before anything is read, the options of :func:`reconstruct` and
     :func:`hdrsff.stream.reconstruct_stream` that would fail (or be meaningless) only once the
@@ -474,6 +511,7 @@ def reconstruct(
                 kw["bracket"] = int(bracket)
             stack = hio.load_stack(source, z_step=z_step, **kw)
     P, H, W = stack.n_slices, stack.height, stack.width
+    _check_memory(stack)
     if isinstance(response, (str, Path)):
         response = Response.from_csv(response)
     register = None
