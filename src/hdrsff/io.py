@@ -208,7 +208,7 @@ class Stack:
         """
         try:
             if frame.page is not None:
-                arr = self._tiff_source(frame.source).read(frame.page)
+                arr = self._plane_source(frame.source).read(frame.page)
             else:
                 arr = _decode_file(frame.source)
         except _ImageError as err:
@@ -311,7 +311,7 @@ class Stack:
     def __exit__(self, *exc):
         self.close()
 
-    def _tiff_source(self, path: Path):
+    def _plane_source(self, path: Path):
         """The open container (multi-page TIFF, or OME-Zarr image) that ``path``'s frames are planes of."""
         with self._tiffs_lock:
             src = self._tiffs.get(path)
