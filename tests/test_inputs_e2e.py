@@ -128,6 +128,10 @@ def test_calibrate_takes_one_bracket(acquisition, tmp_path):
                               "--out", str(tmp_path / "f.csv")], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     np.testing.assert_allclose(Response.from_csv(tmp_path / "f.csv").log_exposure, api.log_exposure, atol=1e-8)
+    r = subprocess.run(exe + ["calibrate", str(exif_dir), "--out", str(tmp_path / "g.csv")], capture_output=True,
+                       text=True)  # the bracket found from the EXIF times
+    assert r.returncode == 0, r.stderr
+    np.testing.assert_allclose(Response.from_csv(tmp_path / "g.csv").log_exposure, api.log_exposure, atol=1e-8)
     # shape from focus still needs 3 slices: one line, the manifest named, nothing written
     r = subprocess.run(exe + ["reconstruct", str(one), "--out", str(tmp_path / "o")], capture_output=True, text=True)
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
@@ -327,3 +331,34 @@ def test_pixel_size_from_the_metadata(acquisition, tmp_path):
         extent[px] = np.ptp(v[:, :2], axis=0)  # the specimen's (masked) extent in x and y, micrometres
     np.testing.assert_allclose(extent[2.5], 2.5 * extent[1.0], rtol=1e-5)
     np.testing.assert_allclose(extent[1.5], 1.5 * extent[1.0], rtol=1e-5)
+
+
+def test_a_folder_of_brackets_is_found_without_bracket(acquisition, tmp_path):
+    """A folder whose EXIF exposure times repeat a cycle (a camera bracketing at every z) is read
+    as brackets of that cycle without --bracket; `--bracket 1` still reads one image per slice;
+    times that do not cycle (auto exposure) stay one image per slice."""
+    acq, _ = acquisition
+    exif_dir = tmp_path / "exif"
+    exif_dir.mkdir()
+    n = 0
+    for p in range(acq.n_slices):
+        for q in range(acq.n_exposures):
+            t = Fraction(acq.exposure(p, q)).limit_denominator(1_000_000)
+            n += 1
+            tifffile.imwrite(exif_dir / f"img_{n}.tif", acq.frames[p][q],
+                             extratags=[(33434, "2I", 1, (t.numerator, t.denominator), True)])
+    exe = [sys.executable, "-m", "hdrsff", "info", str(exif_dir), "--z-step", "2"]
+    info = json.loads(subprocess.run(exe, capture_output=True, text=True, check=True).stdout)
+    assert info["n_slices"] == acq.n_slices and info["is_hdr"]
+    np.testing.assert_allclose(info["exposures_s"], acq.exposure_table, rtol=1e-5)
+    info = json.loads(subprocess.run(exe + ["--bracket", "1"], capture_output=True, text=True, check=True).stdout)
+    assert info["n_slices"] == acq.n_slices * acq.n_exposures and not info["is_hdr"]
+
+    from hdrsff.io import bracket_cycle
+
+    cyc = [0.01, 0.04, 0.16] * 5
+    assert bracket_cycle(cyc) == 3 and bracket_cycle(cyc[:-1]) == 1  # a cycle cut short is no cycle
+    assert bracket_cycle([0.01, 0.012, 0.011, 0.013, 0.01, 0.012]) == 1  # auto exposure
+    assert bracket_cycle([0.01] * 9) == 1 and bracket_cycle(cyc[:6] + [None] * 3) == 1
+    assert bracket_cycle([0.01, 0.04] * 2) == 1  # two cycles: fewer than 3 slices
+    assert bracket_cycle([2.0 ** -k for k in range(16)], min_slices=1) == 16  # one bracket (calibration)

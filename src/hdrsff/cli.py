@@ -41,7 +41,7 @@ def reconstruct(
     threshold_db: Optional[float] = typer.Option(None, "--threshold-db", help="Reliability threshold in dB."),
     z_step: Optional[float] = typer.Option(None, "--z-step", help="Slice spacing in micrometres (folder/TIFF input)."),
     glob: Optional[str] = typer.Option(None, "--glob", help="Folder input: only images matching this pattern."),
-    bracket: int = typer.Option(1, "--bracket", help="Folder input: N consecutive images per z (EXIF exposures)."),
+    bracket: Optional[int] = typer.Option(None, "--bracket", help="Folder input: N consecutive images per z (EXIF exposures); default: the cycle the EXIF exposure times repeat, else 1."),
     align: bool = typer.Option(True, "--align/--no-align", help="Register the slices onto the middle one (stage drift, focus breathing); --no-align for a stack known to be registered."),
     segment: bool = typer.Option(True, "--segment/--no-segment", help="Segment the specimen (mask.png)."),
     grabcut: bool = typer.Option(False, "--grabcut", help="Refine the specimen mask with GrabCut."),
@@ -103,7 +103,7 @@ def reconstruct(
 
             resp = Response.from_csv(response) if response is not None else None
             if follow:
-                src = streaming.follow(stack, z_step=z_step, bracket=bracket, pattern=glob, slices=slices,
+                src = streaming.follow(stack, z_step=z_step, bracket=bracket or 1, pattern=glob, slices=slices,
                                        timeout_s=follow_timeout)
             else:
                 kw = {"pattern": glob} if glob else {}
@@ -187,7 +187,7 @@ def info(
     stack: Path = typer.Argument(..., help="CSV manifest, folder of images, or multi-page TIFF."),
     z_step: Optional[float] = typer.Option(None, "--z-step", help="Slice spacing in micrometres (folder/TIFF input)."),
     glob: Optional[str] = typer.Option(None, "--glob", help="Folder input: only images matching this pattern."),
-    bracket: int = typer.Option(1, "--bracket", help="Folder input: N consecutive images per z (EXIF exposures)."),
+    bracket: Optional[int] = typer.Option(None, "--bracket", help="Folder input: N consecutive images per z (EXIF exposures); default: the cycle the EXIF exposure times repeat, else 1."),
 ):
     """Print what a stack holds (slices, exposures, size, bit depth) without processing it."""
     import json
@@ -267,7 +267,7 @@ def calibrate(
     z_step: Optional[float] = typer.Option(None, "--z-step", help="Slice spacing in micrometres (folder/TIFF input; "
                                            "not needed: calibration does not use z)."),
     glob: Optional[str] = typer.Option(None, "--glob", help="Folder input: only images matching this pattern."),
-    bracket: int = typer.Option(1, "--bracket", help="Folder input: N consecutive images per z (EXIF exposures)."),
+    bracket: Optional[int] = typer.Option(None, "--bracket", help="Folder input: N consecutive images per z (EXIF exposures); default: the cycle the EXIF exposure times repeat, else 1."),
 ):
     """Recover the camera response curve from the exposure brackets of a stack (one bracket is enough)."""
     import numpy as np

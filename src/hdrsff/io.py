@@ -331,7 +331,7 @@ class Stack:
 # --------------------------------------------------------------------------------------------
 # loading
 # --------------------------------------------------------------------------------------------
-def load_stack(path, *, z_step=None, z_start: float = 0.0, bracket: int = 1, pattern: str | None = None,
+def load_stack(path, *, z_step=None, z_start: float = 0.0, bracket: int | None = 1, pattern: str | None = None,
                min_slices: int = MIN_SLICES) -> Stack:
     """Open the stack the user named: a CSV manifest, a folder of images, or a multi-page TIFF.
 
@@ -359,7 +359,7 @@ def load_stack(path, *, z_step=None, z_start: float = 0.0, bracket: int = 1, pat
         For anything wrong with the input, with a one-line message naming the file (and row).
     """
     p = Path(path)
-    folder_only = bracket != 1 or pattern is not None
+    folder_only = bracket not in (1, None) or pattern is not None
     if not p.exists():
         raise InputError(p, "no such file or folder")
     if p.is_dir():
@@ -603,7 +603,7 @@ def _item_error(source, line, name, problem) -> InputError:
     return InputError(source, f"image '{name}': {problem}", row=line)
 
 
-def read_folder(path, z_step=None, z_start: float = 0.0, *, bracket: int = 1, pattern: str | None = None,
+def read_folder(path, z_step=None, z_start: float = 0.0, *, bracket: int | None = 1, pattern: str | None = None,
                 min_slices: int = MIN_SLICES) -> Stack:
     """Read a folder of images, sorted by name in natural order (``image_2`` before ``image_10``).
 
@@ -616,9 +616,11 @@ def read_folder(path, z_step=None, z_start: float = 0.0, *, bracket: int = 1, pa
         names run from high z to low z).
     z_start : float
         z of the first slice, micrometres.
-    bracket : int
+    bracket : int or None
         Images per slice (keyword, default 1).  With ``bracket=n`` every n consecutive images
-        form one exposure bracket; their exposure times must come from EXIF.
+        form one exposure bracket; their exposure times must come from EXIF.  ``None``: found
+        from the EXIF exposure times when they repeat a cycle of n distinct values
+        (:func:`bracket_cycle`, e.g. 0.01, 0.04, 0.16, 0.01, 0.04, 0.16, ... is n = 3), else 1.
     pattern : str, optional
         Shell-style pattern the file names must match (keyword), e.g. ``"pcb_*.jpg"``.
     min_slices : int
@@ -632,9 +634,10 @@ def read_folder(path, z_step=None, z_start: float = 0.0, *, bracket: int = 1, pa
         raise InputError(path, "no such folder" if not path.exists() else "is not a folder")
     step = _check_step(path, z_step, "a folder of images needs the stage step between images: give --z-step UM")
     z_start = _check_start(path, z_start)
-    bracket = int(bracket)
-    if bracket < 1:
-        raise InputError(path, f"bracket must be at least 1 image per slice, got {bracket}")
+    if bracket is not None:
+        bracket = int(bracket)
+        if bracket < 1:
+            raise InputError(path, f"bracket must be at least 1 image per slice, got {bracket}")
     try:
         entries = list(path.iterdir())
     except OSError as err:
@@ -648,17 +651,20 @@ def read_folder(path, z_step=None, z_start: float = 0.0, *, bracket: int = 1, pa
     if not files:
         which = f" matching '{pattern}'" if pattern else f" ({', '.join(IMAGE_SUFFIXES)})"
         raise InputError(path, f"no images{which} in the folder")
-    if len(files) % bracket:
+    if bracket is not None and len(files) % bracket:
         raise InputError(path, f"{len(files)} images is not a whole number of brackets of {bracket}")
-    n_slices = len(files) // bracket
-    if n_slices < min_slices:
-        raise InputError(path, f"only {n_slices} slice(s) ({len(files)} images); "
+    if bracket is not None and len(files) // bracket < min_slices:
+        raise InputError(path, f"only {len(files) // bracket} slice(s) ({len(files)} images); "
                                f"shape from focus needs at least {min_slices}")
 
     headers = _read_headers([(f, True) for f in files])
     for f, hdr in zip(files, headers):
         if isinstance(hdr, _ImageError):
             raise InputError(f, str(hdr))
+    if bracket is None:
+        bracket = bracket_cycle([h.exposure_s for h in headers], min_slices=min_slices)
+        if len(files) // bracket < min_slices:
+            raise InputError(path, f"only {len(files)} image(s); shape from focus needs at least {min_slices} slices")
     ref = headers[0]
     for f, hdr in zip(files[1:], headers[1:]):
         problem = _mismatch(hdr, ref)
@@ -672,6 +678,25 @@ def read_folder(path, z_step=None, z_start: float = 0.0, *, bracket: int = 1, pa
     slices = _group_slices(path, items, what=lambda line, name: name)
     return Stack(source=path, slices=slices, height=ref.height, width=ref.width, channels=ref.channels,
                  dtype=ref.dtype, kind="folder", z_from="z_step")
+
+
+def bracket_cycle(exposures, *, min_slices: int = MIN_SLICES) -> int:
+    """The bracket size that a sequence of exposure times (s, in file order) repeats: the smallest
+    ``n >= 2`` such that the times cycle through the same ``n`` distinct values (to 1 ppm) and
+    there are at least ``min_slices`` whole cycles; 1 when there is none (one image per slice,
+    e.g. a plain stack, or auto-exposure, whose times do not cycle) or a time is missing."""
+    e = list(exposures)
+    if not e or any(x is None for x in e):
+        return 1
+    for n in range(2, len(e) // max(1, min_slices) + 1):
+        if len(e) % n:
+            continue
+        head = e[:n]
+        if any(math.isclose(a, b, rel_tol=_EXPOSURE_RTOL) for i, a in enumerate(head) for b in head[i + 1:]):
+            continue  # not n distinct times
+        if all(math.isclose(x, head[i % n], rel_tol=_EXPOSURE_RTOL) for i, x in enumerate(e)):
+            return n
+    return 1
 
 
 def _check_step(path, z_step, missing_message) -> float:

@@ -408,7 +408,7 @@ def reconstruct(
     threshold_db: float | None = None,
     z_step: float | None = None,
     pattern: str | None = None,
-    bracket: int = 1,
+    bracket: int | None = 1,
     tonemap: str = DEFAULT_TONEMAP,
     align: bool = True,
     align_model: str = "similarity",
@@ -445,9 +445,10 @@ def reconstruct(
         Slice spacing in micrometres for folder / TIFF input.
     pattern : str, optional
         Glob that selects the images of a folder (e.g. ``"pcb_*.jpg"``).
-    bracket : int
+    bracket : int or None
         Folder input: every ``bracket`` consecutive images (by name) form one slice's exposure
-        bracket, with exposure times from EXIF.
+        bracket, with exposure times from EXIF; None: the cycle the EXIF times repeat, else 1
+        (:func:`hdrsff.io.bracket_cycle`).
     align : bool
         Register every slice onto the reference (middle) slice (:mod:`hdrsff.align`: phase
         correlation, then a blur-equalised, flat-region-weighted Gauss-Newton fit of a similarity
@@ -508,7 +509,7 @@ def reconstruct(
         else:
             kw = {"pattern": pattern} if pattern else {}
             if bracket != 1:
-                kw["bracket"] = int(bracket)
+                kw["bracket"] = None if bracket is None else int(bracket)
             stack = hio.load_stack(source, z_step=z_step, **kw)
     P, H, W = stack.n_slices, stack.height, stack.width
     _check_memory(stack)
