@@ -31,20 +31,26 @@ def acquisition(tmp_path_factory):
     return acq, folder
 
 
+def _write_exif_folder(acq, folder, slices=None):
+    """The acquisition's frames (of ``slices``, default all) as TIFF files named in acquisition
+    order, each exposure time only in its EXIF ExposureTime tag (33434, RATIONAL)."""
+    folder.mkdir()
+    n = 0
+    for p in range(acq.n_slices) if slices is None else slices:
+        for q in range(acq.n_exposures):
+            t = Fraction(acq.exposure(p, q)).limit_denominator(1_000_000)
+            n += 1
+            tifffile.imwrite(folder / f"img_{n}.tif", acq.frames[p][q],
+                             extratags=[(33434, "2I", 1, (t.numerator, t.denominator), True)])
+    return folder
+
+
 def test_exif_folder_and_ome_tiff_match_the_manifest(acquisition, tmp_path):
     acq, folder = acquisition
     ref = hdrsff.reconstruct(folder / "manifest.csv", focus="SML")
     dz = float(np.diff(acq.z_um).mean())
-    # (b) folder of TIFFs, exposure only in the EXIF ExposureTime tag (33434, RATIONAL)
-    exif_dir = tmp_path / "exif"
-    exif_dir.mkdir()
-    n = 0
-    for p in range(acq.n_slices):
-        for q in range(acq.n_exposures):
-            t = Fraction(acq.exposure(p, q)).limit_denominator(1_000_000)
-            n += 1
-            tifffile.imwrite(exif_dir / f"img_{n}.tif", acq.frames[p][q],
-                             extratags=[(33434, "2I", 1, (t.numerator, t.denominator), True)])
+    # (b) folder of TIFFs, exposure only in the EXIF ExposureTime tag
+    exif_dir = _write_exif_folder(acq, tmp_path / "exif")
     z0 = float(acq.z_um[0])
     via_exif = hdrsff.reconstruct(exif_dir, z_step=dz, bracket=acq.n_exposures)
     assert via_exif.params["hdr"]
@@ -118,12 +124,7 @@ def test_calibrate_takes_one_bracket(acquisition, tmp_path):
     print(f"one bracket: {err:.4f} stops over values {lo}..{hi}")
     assert err < 0.1
     # a folder of the bracket's frames, exposures in EXIF, no z step (calibration does not use z)
-    exif_dir = tmp_path / "exif"
-    exif_dir.mkdir()
-    for q in range(acq.n_exposures):
-        t = Fraction(acq.exposure(0, q)).limit_denominator(1_000_000)
-        tifffile.imwrite(exif_dir / f"img_{q}.tif", acq.frames[0][q],
-                         extratags=[(33434, "2I", 1, (t.numerator, t.denominator), True)])
+    exif_dir = _write_exif_folder(acq, tmp_path / "exif", slices=[0])
     r = subprocess.run(exe + ["calibrate", str(exif_dir), "--bracket", str(acq.n_exposures),
                               "--out", str(tmp_path / "f.csv")], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
@@ -338,15 +339,7 @@ def test_a_folder_of_brackets_is_found_without_bracket(acquisition, tmp_path):
     as brackets of that cycle without --bracket; `--bracket 1` still reads one image per slice;
     times that do not cycle (auto exposure) stay one image per slice."""
     acq, _ = acquisition
-    exif_dir = tmp_path / "exif"
-    exif_dir.mkdir()
-    n = 0
-    for p in range(acq.n_slices):
-        for q in range(acq.n_exposures):
-            t = Fraction(acq.exposure(p, q)).limit_denominator(1_000_000)
-            n += 1
-            tifffile.imwrite(exif_dir / f"img_{n}.tif", acq.frames[p][q],
-                             extratags=[(33434, "2I", 1, (t.numerator, t.denominator), True)])
+    exif_dir = _write_exif_folder(acq, tmp_path / "exif")
     exe = [sys.executable, "-m", "hdrsff", "info", str(exif_dir), "--z-step", "2"]
     info = json.loads(subprocess.run(exe, capture_output=True, text=True, check=True).stdout)
     assert info["n_slices"] == acq.n_slices and info["is_hdr"]
