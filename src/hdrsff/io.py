@@ -888,17 +888,17 @@ def _ome_metadata(xml_text, n_z, n_c, z_axis, meta):
     pixels = next((el for el in root.iter() if el.tag.rsplit("}", 1)[-1] == "Pixels"), None)
     if pixels is None:
         return
-    def length(name):
-        v, u = pixels.get(f"PhysicalSize{name}"), _LENGTH_UM.get(pixels.get(f"PhysicalSize{name}Unit", "µm").strip().lower())
+    def length(axis):  # PhysicalSize<axis> in micrometres, or None
+        v = pixels.get(f"PhysicalSize{axis}")
+        u = _LENGTH_UM.get(pixels.get(f"PhysicalSize{axis}Unit", "µm").strip().lower())
         return float(v) * u if v is not None and u is not None and _is_number(v) and math.isfinite(float(v)) else None
 
     if meta.get("pixel") is None:
         meta["pixel"] = _square_pixel(length("X"), length("Y"))
         meta["pixel_from"] = "OME PhysicalSizeX" if meta["pixel"] else None
-    size = pixels.get("PhysicalSizeZ")
-    unit = _LENGTH_UM.get(pixels.get("PhysicalSizeZUnit", "µm").strip().lower())
-    if size is not None and unit is not None and _is_number(size) and math.isfinite(float(size)) and float(size) != 0:
-        meta["step"] = float(size) * unit
+    step = length("Z")
+    if step:
+        meta["step"] = step
         meta["step_from"] = "OME PhysicalSizeZ"
     planes = [el for el in pixels if el.tag.rsplit("}", 1)[-1] == "Plane"]
     if not planes:
@@ -967,8 +967,6 @@ def _zarr_layout(path: Path) -> _ZarrLayout:
             group, where = root["0"], path / "0"
             attrs = dict(group.attrs)
             ome = attrs.get("ome", attrs)
-    except _ImageError:
-        raise
     except Exception as err:
         raise _ImageError(f"cannot be opened as OME-Zarr ({_short(err)})") from None
     ms = ome.get("multiscales")
@@ -996,7 +994,8 @@ def _zarr_layout(path: Path) -> _ZarrLayout:
     for tr in list(ds.get("coordinateTransformations") or []) + list(m.get("coordinateTransformations") or []):
         if tr.get("type") == "scale" and len(tr.get("scale", [])) == len(shape):
             scale = [a * float(b) for a, b in zip(scale, tr["scale"])]
-    def length(axis):
+
+    def length(axis):  # the axis' scale in micrometres, or None
         k = names.index(axis)
         unit = _LENGTH_UM.get(str(units[k]).strip().lower()) if units[k] else None
         return scale[k] * unit if unit is not None and math.isfinite(scale[k]) and scale[k] != 0 else None
@@ -1009,7 +1008,7 @@ def _zarr_layout(path: Path) -> _ZarrLayout:
             xml = cand.read_text(encoding="utf-8", errors="replace")
             break
     return _ZarrLayout(image, names, size.get("z", 1), size.get("c", 1), step, pixel, xml,
-                       str(Path(where.relative_to(path)) / ds["path"]) if where != path else str(ds["path"]))
+                       str(where.relative_to(path) / ds["path"]))
 
 
 def read_zarr_stack(path, z_step=None, z_start: float = 0.0, *, min_slices: int = MIN_SLICES) -> Stack:

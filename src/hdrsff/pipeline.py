@@ -340,8 +340,12 @@ def batch_memory_bytes(stack: "hio.Stack") -> int:
 def _available_memory() -> int | None:
     """Memory the system can give (MemAvailable + SwapFree, bytes), or None where it cannot say."""
     try:
+        info = {}
         with open("/proc/meminfo") as fh:
-            info = {line.split(":")[0]: int(line.split()[1]) * 1024 for line in fh if line.split()[1:2]}
+            for line in fh:  # "MemAvailable:   12345678 kB"
+                name, _, rest = line.partition(":")
+                if rest.split():
+                    info[name] = int(rest.split()[0]) * 1024
         return info["MemAvailable"] + info.get("SwapFree", 0)
     except (OSError, KeyError, ValueError, IndexError):
         return None
