@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test bench clean setup bytecode
+.PHONY: demo test bench validate clean setup bytecode
 
 setup: $(STAMP)
 
@@ -32,5 +32,10 @@ bench: bytecode
 	$(PY) benchmarks/bench_follow.py
 	$(PY) benchmarks/bench_floor.py
 
+# the validation table on every data set with truth (docs/validation.md; about 10 minutes on 2 cores)
+validate: bytecode
+	$(PY) -m hdrsff experiment validate --out validation-out --docs docs/validation.md --quiet
+	@cat docs/validation.md
+
 clean:
-	rm -rf $(VENV) demo-out .pytest_cache
+	rm -rf $(VENV) demo-out validation-out .pytest_cache

@@ -106,7 +106,11 @@ def test_defaults_leave_a_still_stack_alone_and_align_a_drifting_one(sim, runs):
     depth is that of ``align=False``) or aligns it within the tolerance; the drifting one moves."""
     name, _, _, truth, _, _ = sim
     d = runs["still_default"]
-    assert d.params["align_motion_px"] <= (al.STILL_PX if d.alignment is None else 0.5), d.params
+    if d.alignment is None:  # within the tolerance, or a fitted motion the still test finds insignificant
+        assert d.params["align_motion_px"] <= al.STILL_PX or d.params["align_reason"].startswith("still: fitted"), \
+            d.params
+    else:
+        assert d.params["align_motion_px"] <= 0.5, d.params
     if d.alignment is None:
         assert runs["rmse"](d) == pytest.approx(runs["still"], rel=1e-6)
     moving = _max_corner_error(truth, np.repeat(np.eye(2, 3)[None], len(truth), 0), (H, W))

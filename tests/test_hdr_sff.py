@@ -36,7 +36,7 @@ from hdrsff.pipeline import DEFAULT_FOCUS, DEFAULT_WINDOW, _calibration_slices
 from hdrsff.response import Response, calibrate
 from hdrsff.simulate import SPECIMENS, Camera, simulate
 from hdrsff.simulate.acquire import HIGHLIGHT_EXPOSURE_S
-from hdrsff.tonemap.local import local_tonemap, log_encode, sff_stack
+from hdrsff.tonemap.local import fs_ltmo_decompose, local_tonemap, log_encode, log_output, sff_stack
 
 OPS = (DEFAULT_FOCUS, "LAPM", "TENG", "GLVA")
 LN2 = np.log(2.0)
@@ -236,10 +236,17 @@ def test_log_encode_by_hand_and_sff_stack_is_fs_ltmo_then_log():
     np.testing.assert_allclose(log_encode(np.float32(0.01), decades=2.0), 0.0, atol=1e-6)
     rng = np.random.default_rng(0)
     lum = np.exp(rng.normal(0, 2.0, (4, 40, 50))).astype(np.float32)
-    np.testing.assert_allclose(sff_stack(lum), log_encode(local_tonemap(lum)), atol=1e-6)
+    v = sff_stack(lum)
+    # below white: the display's tone mapping, log-encoded; above white: kept (not clipped at 1)
+    below = local_tonemap(lum) < 1
+    np.testing.assert_allclose(v[below], log_encode(local_tonemap(lum))[below], atol=1e-6)
+    dec = fs_ltmo_decompose(lum)
+    lp = log_output(dec.log_lum, dec.base_z, dec.stats.p_hi, dec.stats.compression, clip=False)
+    np.testing.assert_allclose(v, np.maximum(1 + lp / 4, 0), atol=1e-6)
+    assert (v[~below] > 1).all() and (~below).any()
     rgb = np.stack([lum, 0.5 * lum, 2 * lum], axis=-1)
     L = 0.2126 * rgb[..., 0] + 0.7152 * rgb[..., 1] + 0.0722 * rgb[..., 2]
-    np.testing.assert_allclose(sff_stack(rgb), log_encode(local_tonemap(L)), atol=1e-5)
+    np.testing.assert_allclose(sff_stack(rgb), sff_stack(L), atol=1e-5)
     # equal ratios of radiance give equal steps in V where no compression is needed
     small = np.full((3, 30, 30), 0.5, np.float32)
     small[:, :, 15:] = 0.05

@@ -52,11 +52,22 @@ Algorithm (:func:`estimate_alignment`)
 5. Stack-wide fit (``scale_degree``, default 1): ``log`` scale and rotation of slice ``k`` as a
    polynomial in ``k - ref`` by inverse-variance weighted least squares over the pairs; a pair
    whose scale is off the fit by more than 7e-4 per step and 25 standard errors keeps its own
-   (an uneven focus step is real, :func:`_fit_steps`).  Translations stay per pair.
+   (an uneven focus step is real, :func:`_fit_steps`).  Translations stay per pair.  A pair's
+   variance is the larger of the Gauss-Newton one and the tile-clustered ("sandwich") one of
+   :func:`hdrsff._motion.pair_band` (32 px tiles as clusters; White 1980, Liang & Zeger 1986):
+   where defocus changes the look of a few structures (a blurred bright pad grows, the sharp
+   side of a height step moves) those tiles disagree with the rest, and the pair's scale is
+   that uncertain.  On independent_sim's chip (pillbox-like defocus, 1.6 px per slice) the
+   pairs next to the reference read 1.1-1.5 % of scale per step where the truth is 0 (still)
+   or 0.25 % (drift); with model-based variances alone they were "significant" (> 25 standard
+   errors) and kept their own scale: 5.5 px at the corners on the still chip, 7.4 px off the
+   same-focus near-truth on chip_drift; now 0.26 / 0.47 px (``tests/test_align_accuracy.py``);
+   the simulator's stacks are unchanged (0.095 px on the 1024 x 768 screw).
 6. Composition ``M_b = T_ab o M_a``, ``M_ref = I``; coverage; gains (least-squares brightness
    factor per slice, :func:`normalise_brightness`).
 
-A pair whose fit fails (singular, implausible -- scale step > 10 %, rotation > 0.05 rad, the
+All the pairs that fell back are reported in one :class:`AlignmentWarning` line (one entry
+each in ``Alignment.notes``).  A pair whose fit fails (singular, implausible -- scale step > 10 %, rotation > 0.05 rad, the
 image centre more than ``max(3 px, 2 %)`` from the phase-correlation shift --, or whose
 registration images correlate below 0.2) falls back to the phase-correlation shift, or to the
 identity when phase correlation is inconclusive too, and says so (``Alignment.notes``, an
@@ -350,6 +361,26 @@ def _implausible(m, model: str, shift=None, centre=None) -> str:
         if np.abs(d - np.asarray(shift)).max() > tol:
             return f"centre moves ({d[0]:.1f}, {d[1]:.1f}) px, phase correlation says ({shift[0]:.1f}, {shift[1]:.1f})"
     return ""
+
+
+def _one_line(failed) -> str:
+    """One warning line for the pairs that fell back: ``[(slice, note), ...]`` grouped by the note
+    (correlation values dropped), e.g. "alignment: slices 11-13: fine registration failed (the
+    registered images do not correlate, cc < 0.2); coarse estimate kept"."""
+    groups: dict[str, list[int]] = {}
+    for b, note in failed:
+        key = re.sub(r" \(cc -?[0-9.]+\)", f", cc < {_MIN_CC:g}", note)
+        groups.setdefault(key, []).append(int(b))
+    parts = []
+    for key, ks in groups.items():
+        ks = sorted(ks)
+        runs, start = [], ks[0]
+        for x, y in zip(ks, ks[1:] + [None]):
+            if y != x + 1:
+                runs.append(f"{start}" if start == x else f"{start}-{x}")
+                start = y
+        parts.append(f"slice{'s' if len(ks) > 1 else ''} {', '.join(runs)}: {key}")
+    return "alignment: " + "; ".join(parts)
 
 
 def _short(err: Exception) -> str:
@@ -891,6 +922,7 @@ _LK_ITER_COARSE = 12
 _LANCZOS_FROM = 0.05  # px: the fine fit switches from the bicubic to the Lanczos warp below this step
 _ROBUST_UPDATES = 2  # iterations that recompute the Cauchy weights (then frozen: IRLS that keeps
 # re-weighting a near-converged fit only oscillates)
+_SANDWICH_TILE = 32  # px of the working grid: tiles (clusters) of the pair fits' sandwich covariance
 _MIN_CC = 0.2  # a pair whose registration images correlate less than this did not register
 
 
@@ -906,7 +938,9 @@ def _coarse_pair(sa: _Slice, sb: _Slice, *, model: str, coarse: bool = True):
     d, response = _phase_shift(sa.phase, sb.phase)
     d = d / np.array([sa.phase.shape[1] / w, sa.phase.shape[0] / h])
     info = {"method": "lk", "cc": None, "phase_shift": d, "phase_response": response, "note": ""}
-    m = np.array([[1.0, 0.0, d[0]], [0.0, 1.0, d[1]]])
+    # an inconclusive peak is no estimate (a periodic texture, a thread, aliases it by a whole period):
+    # the fit then starts from no motion
+    m = np.array([[1.0, 0.0, d[0]], [0.0, 1.0, d[1]]]) if response >= _MIN_PHASE_RESPONSE else np.eye(2, 3)
     if coarse:
         hh, hw = sa.rep_half.shape
         fx, fy = hw / w, hh / h
@@ -922,9 +956,14 @@ def _coarse_pair(sa: _Slice, sb: _Slice, *, model: str, coarse: bool = True):
 
 
 def _fine_pair(sa: _Slice, sb: _Slice, m, *, model: str, equalise: bool, window: float, iterations: int,
-               robust: float, weight=None, check=None):
+               robust: float, weight=None, check=None, sandwich: bool = False):
     """Refine ``m`` on the blur-equalised registration images at the working size (Lanczos),
-    weighted by ``weight`` (on ``a``'s grid).  Raises ValueError when the fit fails."""
+    weighted by ``weight`` (on ``a``'s grid).  Raises ValueError when the fit fails.
+
+    ``sandwich``: also return, as ``info["sandwich"]``, the tile-clustered covariance of the
+    similarity parameters ``(tx, ty, a, b)`` at the fitted map (:func:`hdrsff._motion.pair_band`,
+    tiles of :data:`_SANDWICH_TILE` px), or None where it cannot be formed.
+    """
     h, w = sa.rep.shape
     centre = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
     if equalise and sa.ladder is not None and sb.ladder is not None:
@@ -938,6 +977,10 @@ def _fine_pair(sa: _Slice, sb: _Slice, m, *, model: str, equalise: bool, window:
         raise ValueError(f"implausible transform: {why}")
     if lk["cc"] is not None and lk["cc"] < _MIN_CC:
         raise ValueError(f"the registered images do not correlate (cc {lk['cc']:.3f})")
+    if sandwich:
+        from ._motion import pair_band
+
+        lk["sandwich"] = pair_band(ra, rb, m, weight, _SANDWICH_TILE)["cov"]
     return m, lk
 
 
@@ -998,6 +1041,7 @@ def estimate_alignment(
     robust: float = 2.0,
     brightness: bool | str = "auto",
     workers: int | None = None,
+    state: dict | None = None,
 ) -> Alignment:
     """Register every slice of a focal stack onto the reference slice's grid.
 
@@ -1044,6 +1088,11 @@ def estimate_alignment(
         when every value is >= 0 (a gain is meaningless on log radiance).
     workers : int, optional
         Threads (default: the CPU count, at most 4).
+    state : dict, optional
+        Receives what the motion test (:func:`hdrsff._motion.motion_test`) needs: ``slices`` (the
+        prepared slices), ``pair_mats`` (final pair maps on the working grid, ``{b: (a, M_ab)}``),
+        ``order``, ``weights`` (fine-fit weights on the reference grid) and ``composed``
+        (working-grid maps onto the reference).
 
     Returns
     -------
@@ -1168,7 +1217,8 @@ def estimate_alignment(
             b - ref) else None
         try:
             return _fine_pair(slices[a], slices[b], m, model=model, equalise=equalise, window=_WINDOW,
-                              iterations=iterations, robust=robust, weight=wa, check=check)
+                              iterations=iterations, robust=robust, weight=wa, check=check,
+                              sandwich=var_idx is not None)
         except (cv2.error, ValueError, np.linalg.LinAlgError) as err:
             return None, _short(err)
 
@@ -1183,16 +1233,29 @@ def estimate_alignment(
         cv_ = lk["cov"]
         if var_idx is not None and cv_ is not None:
             variances[b] = tuple(float(cv_[i, i]) if i is not None else 1.0 for i in var_idx)
+            if lk.get("sandwich") is not None:
+                # the stack fit weighs each pair by the larger of its model-based and its
+                # tile-clustered variance: a defocus artefact (a blurred pad, a step edge) that
+                # drives a pair's scale is a few tiles disagreeing with the rest, noise is not
+                sv = {"similarity": (2, 3), "scale": (2, None), "euclidean": (None, 3)}[model]
+                variances[b] = tuple(max(v, float(lk["sandwich"][i, i])) if i is not None else v
+                                     for v, i in zip(variances[b], sv))
+
+    failed = []
     for b in [b for _, b in order]:
         if pairs[b]["note"]:
-            msg = f"slice {b} -> {pairs[b]['neighbour']}: {pairs[b]['note']}"
-            notes.append(msg)
-            warnings.warn(msg, AlignmentWarning, stacklevel=2)
+            notes.append(f"slice {b} -> {pairs[b]['neighbour']}: {pairs[b]['note']}")
+            failed.append((b, pairs[b]["note"]))
+    if failed:
+        warnings.warn(_one_line(failed), AlignmentWarning, stacklevel=3)
     fit_notes: list[str] = []
     if scale_degree is not None and model in ("similarity", "scale", "euclidean"):
         pair_mats = _fit_steps(pair_mats, variances, ref, int(scale_degree), centre_w, model, fit_notes)
 
     composed = chain(pair_mats)
+    if state is not None:
+        state.update(slices=slices, pair_mats=dict(pair_mats), order=order, weights=wref, reference=ref,
+                     composed=composed.copy(), pairs=pairs, workers=nw)
     if (sh, sw) != (h, w):
         for k in range(p):
             if k != ref:
@@ -1219,21 +1282,29 @@ PROBE_SIZE = 256
 
 
 def align_if_moving(images, *, still_px: float | None = STILL_PX, probe_size: int = PROBE_SIZE,
-                    max_size: int = 512, **kwargs) -> tuple[Alignment | None, float]:
-    """Align a stack unless it does not move: a cheap registration first, the full one if needed.
+                    max_size: int = 512, report: dict | None = None, **kwargs) -> tuple[Alignment | None, float]:
+    """Align a stack only where it moves: a cheap registration and a motion test first, the full
+    registration if needed.
 
     The stack is registered at ``probe_size`` px (:func:`estimate_alignment`, about a quarter of
-    the work at 512 px); if no slice's map moves a corner of the reference grid by more than
-    ``still_px`` (:attr:`Alignment.motion_px`, in full-resolution pixels) the stack is taken as
-    registered and ``(None, motion)`` is returned, so that nothing is resampled; otherwise the
-    stack is registered at ``max_size`` and ``(alignment, motion)`` returned.
+    the work at 512 px).  It is taken as registered, and ``(None, motion)`` returned so that
+    nothing is resampled, when no slice's map moves a corner of the reference grid by more than
+    ``still_px`` (:attr:`Alignment.motion_px`, full-resolution pixels) *or* when the motion the
+    probe fitted is not distinguishable from defocus change: :func:`hdrsff._motion.motion_test`
+    compares each slice's composed motion with its uncertainty from the spatial consistency of the
+    pair fits (tiles as clusters) and their agreement across two bands.  Otherwise the stack is
+    registered at ``max_size`` and ``(alignment, motion)`` returned.
+
+    Why the test: defocus changes what a blurred pad, a height step or a bevel highlight looks
+    like, and registration reads that as motion: the probe alone read 1.4-8.4 px on
+    independent_sim's still scenes (all resampled, chip's depth RMSE 0.763 -> 1.110 z-steps).  With
+    the test none of those, nor the simulator's still specimens (seeds 0-2), nor the WLSR stacks is
+    resampled; the drifting scenes and a 0.6 px drift still are (figures in :data:`hdrsff._motion.Z_MOVING`).
 
     Why a tolerance of 0.2 px: on the simulator (512 x 384, 14 slices, HDR, seed 0, supersample 2)
     leaving a drift of 0.25 px at the extreme slices uncorrected changes the depth RMSE by
     -0.1 % (screw) and +1.7 % (dome), 0.5 px by +0.9 % / +9.4 %, 1 px by +10 % / +30 %
-    (``benchmarks/align_accuracy.py --still``); the probe reads 0.11 px on the still 1024 x 768
-    screw of ``benchmarks/bench_hdr.py`` (0.08 px at 512), and resampling that still stack
-    onto its own grid costs 3 % of depth RMSE and about a third of the run time.
+    (``benchmarks/align_accuracy.py --still``).
 
     Parameters
     ----------
@@ -1241,22 +1312,39 @@ def align_if_moving(images, *, still_px: float | None = STILL_PX, probe_size: in
         As :func:`estimate_alignment` (``linear=`` the radiance for HDR input).
     still_px : float or None
         Motion tolerance in pixels of the full-resolution grid; None: always align at
-        ``max_size``.
+        ``max_size`` (no test).
     probe_size, max_size : int
         Working sizes of the probe and of the alignment.
+    report : dict, optional
+        Receives ``reason`` (one line: why the stack was or was not resampled), and ``z``,
+        ``sigma_px``, ``slice`` of the test.
     """
+    from ._motion import motion_test
+
+    report = {} if report is None else report
+    if still_px is None:
+        al = estimate_alignment(images, max_size=max_size, **kwargs)
+        report["reason"] = "aligned: always (no still test)"
+        return al, al.motion_px
     first = np.asarray(images[0])
     longer = max(first.shape[:2])
-    if still_px is None or probe_size >= min(longer, max_size):
-        al = estimate_alignment(images, max_size=max_size, **kwargs)
-        motion = al.motion_px
-        return (None if still_px is not None and motion <= still_px else al), motion
+    size = min(probe_size, max_size)
+    full = size >= min(longer, max_size)  # the probe is the full alignment
+    state: dict = {}
     with warnings.catch_warnings():  # the probe's fallbacks are reported by the full alignment, if any
         warnings.simplefilter("ignore", AlignmentWarning)
-        probe = estimate_alignment(images, max_size=probe_size, **kwargs)
+        probe = estimate_alignment(images, max_size=max_size if full else size, state=state, **kwargs)
     motion = probe.motion_px
-    if motion <= still_px and not probe.notes:
+    test = motion_test(state, probe.working_scale, still_px) if motion > still_px else {
+        "moving": False, "reason": f"still: fitted motion {motion:.2f} px is within the tolerance {still_px:g} px"}
+    report.update({k: v for k, v in test.items() if k in ("reason", "z", "sigma_px", "slice")})
+    if not test["moving"]:
         return None, motion
+    if full:
+        failed = [(p_["slice"], p_["note"]) for p_ in probe.pairs if p_["note"]]
+        if failed:
+            warnings.warn(_one_line(failed), AlignmentWarning, stacklevel=2)
+        return probe, motion
     al = estimate_alignment(images, max_size=max_size, **kwargs)
     return al, al.motion_px
 
@@ -1272,10 +1360,15 @@ class PairRegistrar:
     """
 
     def __init__(self, *, model: str = "similarity", max_size: int = 512, equalise: bool = True,
-                 iterations: int = 10, max_blur: float = 3.0, robust: float = 2.0):
+                 iterations: int = 10, max_blur: float = 3.0, robust: float = 2.0, still_px: float | None = None):
         if model not in MODELS:
             raise ValueError(f"model must be one of {MODELS}, not {model!r}")
         self.model, self.max_size, self.equalise = model, int(max_size), bool(equalise)
+        # still_px: test the chain for motion as it grows (hdrsff._motion.ChainTest); :attr:`moving`
+        # says whether the stack has been found moving (always True without the test)
+        self.still_px = None if still_px is None else float(still_px)
+        self.test = None
+        self.count = 0
         self.iterations, self.robust = int(iterations), float(robust)
         self.opts = _slice_options(max_blur if equalise else 0.0)
         if not equalise:
@@ -1318,9 +1411,26 @@ class PairRegistrar:
             if resp < _MIN_PHASE_RESPONSE:
                 m = np.eye(2, 3)
                 info["note"] += f"; phase correlation inconclusive (response {resp:.3f}), identity used"
+        self.count += 1
+        if self.still_px is not None:
+            from ._motion import ChainTest
+
+            if self.test is None:
+                self.test = ChainTest(sw / w, self.still_px)
+            info["moving"] = self.test.push(prev, cur, m, self.count)
         if (sh, sw) != (h, w):
             m = _rescale(m, w / sw, h / sh)
         return np.asarray(m, np.float64), info
+
+    @property
+    def moving(self) -> bool:
+        """Whether the slices pushed so far move (True when no test was asked for)."""
+        return self.test.moving if self.test is not None else self.still_px is None
+
+    @property
+    def reason(self) -> str | None:
+        """Why the stack is taken as moving or still (None without the test)."""
+        return None if self.test is None else self.test.reason
 
 
 def register_pair(template, moving, *, model: str = "similarity", equalise: bool = True, iterations: int = 10,

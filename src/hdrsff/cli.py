@@ -49,7 +49,7 @@ def reconstruct(
     align_still_px: Optional[float] = typer.Option(None, "--align-still-px", help="A stack that a quick registration (at 256 px) finds moving by no more than this many pixels is not resampled (default 0.2); 0 = always align."),
     tonemap: str = typer.Option("local", "--tonemap", help="Tone mapper for HDR brackets (see `hdrsff tonemappers`)."),
     response: Optional[Path] = typer.Option(None, "--response", help="Saved response curve CSV (skip calibration)."),
-    response_method: str = typer.Option("debevec", "--response-method", help="debevec | robertson | mitsunaga."),
+    response_method: str = typer.Option("debevec", "--response-method", help="debevec | robertson | mitsunaga | slope (brackets 3 stops apart)."),
     save_radiance: bool = typer.Option(False, "--save-radiance", help="Also write the merged radiance (HDR input)."),
     save_tonemapped: bool = typer.Option(False, "--save-tonemapped", help="Also write the 8-bit tone-mapped slices."),
     pixel_size: Optional[float] = typer.Option(None, "--pixel-size", help="Pixel size on the specimen in micrometres (mesh, x3p, report); default: the stack's metadata (OME PhysicalSizeX, ImageJ resolution, OME-Zarr scale), else 1."),
@@ -203,7 +203,7 @@ def info(
 
 @app.command()
 def experiment(
-    name: str = typer.Argument(..., help="Experiment: table1 | table2 | materials | wlsr."),
+    name: str = typer.Argument(..., help="Experiment: table1 | table2 | materials | wlsr | validate."),
     out_dir: Path = typer.Option(Path("experiment-out"), "--out", "-o", help="Output folder."),
     data: Optional[Path] = typer.Option(None, "--data", help="wlsr: folder holding the data (default ../shared/data)."),
     specimens: Optional[str] = typer.Option(None, "--specimens", help="Comma-separated specimens (default screw,letter,chip)."),
@@ -215,6 +215,10 @@ def experiment(
     operators: Optional[str] = typer.Option(None, "--operators", help="table1/materials: comma-separated focus operators (default Table 1's 22)."),
     tonemappers: Optional[str] = typer.Option(None, "--tonemappers", help="table2: comma-separated tone mappers (default all)."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar, no table on the terminal."),
+    sets: Optional[str] = typer.Option(None, "--sets", help="validate: comma-separated data sets (default independent,simulator,wlsr)."),
+    option: Optional[list[str]] = typer.Option(None, "--set", help="validate: a reconstruct option KEY=VALUE (repeatable), e.g. --set tonemap=logarithmic --set align=false."),
+    docs: Optional[Path] = typer.Option(None, "--docs", help="validate: also write the Markdown table to this file (make validate: docs/validation.md)."),
+    cases: bool = typer.Option(True, "--cases/--no-cases", help="validate: include the simulator's widened acquisitions."),
 ):
     """Run one of the accuracy experiments and write its tables (CSV, Markdown) and plots (PNG)."""
     import csv
@@ -224,6 +228,22 @@ def experiment(
     from . import experiments
     from . import io as hio
 
+    if name == "validate":
+        from . import validation
+
+        chosen = tuple(experiments.parse_list(sets) or validation.SETS)
+        opts = validation.parse_options(option)
+        settings = experiments.make_settings(size, width, height, slices)
+        with Progress(TextColumn("[bold]{task.description}"), TimeElapsedColumn(), console=err, transient=True,
+                      disable=quiet or not err.is_terminal) as bar:
+            task = bar.add_task("validate", total=None)
+            val = validation.run_validation(out_dir, sets=chosen, options=opts, data_dir=data,
+                                            seeds=experiments.parse_seeds(seeds), settings=settings, cases=cases,
+                                            progress=lambda label: bar.update(task, description=label), docs=docs)
+        if not quiet:
+            out.print(validation.markdown(val), markup=False, soft_wrap=True)
+            out.print(f"wrote {len(val.paths)} files in {val.seconds:.0f} s")
+        return
     if name not in experiments.EXPERIMENTS:
         raise HdrsffError(f"unknown experiment {name!r}; available: {', '.join(experiments.EXPERIMENTS)}")
     if name != "wlsr":
@@ -263,7 +283,7 @@ def experiment(
 def calibrate(
     stack: Path = typer.Argument(..., help="CSV manifest (or folder) with exposure brackets."),
     out_csv: Path = typer.Option(..., "--out", "-o", help="Response CSV to write (a PNG plot goes beside it)."),
-    method: str = typer.Option("debevec", "--method", help="debevec | robertson | mitsunaga."),
+    method: str = typer.Option("debevec", "--method", help="debevec | robertson | mitsunaga | slope (brackets 3 stops apart)."),
     z_step: Optional[float] = typer.Option(None, "--z-step", help="Slice spacing in micrometres (folder/TIFF input; "
                                            "not needed: calibration does not use z)."),
     glob: Optional[str] = typer.Option(None, "--glob", help="Folder input: only images matching this pattern."),
@@ -312,7 +332,7 @@ def _needs_step(path: Path) -> bool:
 
 @app.command()
 def simulate(
-    scene: str = typer.Argument(..., help="Specimen: screw | letter | chip | dome."),
+    scene: str = typer.Argument(..., help="Specimen: screw | letter | chip | dome | slanted | sphere."),
     out_dir: Path = typer.Option(..., "--out", "-o", help="Folder to write (manifest.csv, frames/, truth/)."),
     mode: str = typer.Option("bracket", "--mode", help="bracket (HDR: every exposure at every z) | auto (plain SFF)."),
     width: int = typer.Option(512, "--width", help="Image width, pixels."),
@@ -325,13 +345,25 @@ def simulate(
     drift: float = typer.Option(0.0, "--drift", help="Largest random-walk stage drift, pixels."),
     magnification: float = typer.Option(0.0, "--magnification", help="Magnification change per slice (0.0025 = 0.25 %)."),
     supersample: int = typer.Option(1, "--supersample", help="Render the optics N times finer and integrate each camera pixel (use 2 for drift studies: the drift then does not resample the camera image)."),
+    case: Optional[str] = typer.Option(None, "--case", help="A named widened setting (hdrsff.simulate.cases()): bracket4_3stops, s_curve_black, ring_light, pillbox, textureless, vignette_prnu, ..."),
+    n_exposures: Optional[int] = typer.Option(None, "--n-exposures", help="Bracket of N exposures (from the shortest default one up), instead of --exposures."),
+    stops: Optional[float] = typer.Option(None, "--stops", help="Bracket spacing in stops (default 2)."),
+    response: str = typer.Option("gamma", "--response", help="Camera response: gamma | s_curve | knee | linear."),
+    black_level: float = typer.Option(0.0, "--black-level", help="Pedestal added to every code, DN."),
+    bits: int = typer.Option(8, "--bits", help="Output bit depth: 8, 10, 12, 14 or 16 (above 8: 16-bit PNG, codes left-justified)."),
+    vignetting: float = typer.Option(0.0, "--vignetting", help="cos^4 vignetting: irradiance lost at the corners (0.4 = corners at 60 %)."),
+    prnu: float = typer.Option(0.0, "--prnu", help="Pixel gain non-uniformity, rms (0.01 = 1 %)."),
+    light: str = typer.Option("coaxial", "--light", help="Illumination: coaxial | ring."),
+    ring_angle: float = typer.Option(35.0, "--ring-angle", help="Ring light: angle of its light from the optical axis, degrees."),
+    psf: str = typer.Option("gaussian", "--psf", help="Defocus PSF: gaussian | pillbox."),
+    textureless: bool = typer.Option(False, "--textureless/--textured", help="Give the specimen a textureless patch."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing output folder."),
 ):
     """Simulate a microscope acquisition of a specimen, with its ground truth."""
     from . import simulate as sim
 
-    if scene not in sim.SPECIMENS:
-        raise HdrsffError(f"unknown scene {scene!r}; choose one of {', '.join(sim.SPECIMENS)}")
+    if scene not in sim.ALL_SPECIMENS:
+        raise HdrsffError(f"unknown scene {scene!r}; choose one of {', '.join(sim.ALL_SPECIMENS)}")
     if mode not in ("bracket", "auto"):
         raise HdrsffError(f"--mode must be bracket or auto, not {mode!r}")
     kw = {}
@@ -346,6 +378,23 @@ def simulate(
         raise HdrsffError("--slices must be at least 3")
     if supersample < 1:
         raise HdrsffError("--supersample must be a positive integer")
+    widened = dict(n_exposures=n_exposures, stops=stops, response=response, black_level=black_level, bits=bits,
+                   vignetting=vignetting, prnu=prnu, light=light, ring_angle_deg=ring_angle, psf=psf,
+                   textureless=textureless or None)
+    defaults = dict(n_exposures=None, stops=None, response="gamma", black_level=0.0, bits=8, vignetting=0.0,
+                    prnu=0.0, light="coaxial", ring_angle_deg=35.0, psf="gaussian", textureless=None)
+    widened = {k: v for k, v in widened.items() if v != defaults[k]}
+    if case is not None:
+        named = sim.cases(extra=True)
+        if case not in named:
+            raise HdrsffError(f"unknown case {case!r}; choose one of {', '.join(named)}")
+        clash = sorted(k for k in widened if k in named[case] and widened[k] != named[case][k])
+        if clash:
+            raise HdrsffError(f"--case {case} sets {', '.join(clash)} itself")
+        widened = {**named[case], **widened}
+    if "exposures" in kw and ("n_exposures" in widened or "stops" in widened):
+        raise HdrsffError("give either --exposures or --n-exposures/--stops")
+    kw.update(widened)
     if out_dir.exists() and not out_dir.is_dir():
         raise HdrsffError(f"{out_dir}: exists and is not a folder")
     if out_dir.exists() and any(out_dir.iterdir()) and not overwrite:  # before the simulation, which takes a while
@@ -444,6 +493,10 @@ def evaluate(
 
 def main(argv=None):
     """Console entry point: run the typer app, turning user errors into one line."""
+    import warnings
+
+    # a warning prints as one line, "Category: message", without the source line Python adds
+    warnings.formatwarning = lambda message, category, *_, **__: f"{category.__name__}: {message}\n"
     try:
         app(args=argv, standalone_mode=False)
     except HdrsffError as e:

@@ -158,7 +158,7 @@ range as first-to-last slice), to express its RMSE in z-steps."""
 SIZES: dict[str, tuple[int, int]] = {"small": (128, 96), "default": (512, 384), "large": (1024, 768)}
 """Named image sizes (width, height) in pixels; the field of view is always 1024 x 768 µm."""
 
-EXPERIMENTS: tuple[str, ...] = ("table1", "table2", "materials", "wlsr")
+EXPERIMENTS: tuple[str, ...] = ("table1", "table2", "materials", "wlsr", "validate")
 
 _ABSOLUTE_WARNING = ".*expects absolute luminance.*"
 
@@ -207,6 +207,7 @@ class Trial:
     z_um: np.ndarray
     z_step_um: float
     pixel_um: float
+    camera: object = None  # the simulator's Camera (its true response curve), when known
 
 
 def acquire(specimen: str, seed: int, settings: Settings, workdir) -> Trial:
@@ -226,7 +227,8 @@ def acquire(specimen: str, seed: int, settings: Settings, workdir) -> Trial:
     z = stacks["bracket"].z.astype(np.float64)
     return Trial(specimen=specimen, seed=int(seed), hdr_stack=stacks["bracket"], plain_stack=stacks["auto"],
                  truth=acq.height_um.astype(np.float32), mask=acq.mask.astype(bool), z_um=z,
-                 z_step_um=float(np.mean(np.diff(z))), pixel_um=float(acq.specimen.pixel_um))
+                 z_step_um=float(np.mean(np.diff(z))), pixel_um=float(acq.specimen.pixel_um),
+                 camera=getattr(acq, "camera", None))
 
 
 def tonemapped_grey(stack, hdr, name: str) -> np.ndarray:
@@ -268,8 +270,11 @@ def depth_map(grey: np.ndarray, z_um, operator: str, *, window: int = 9, referen
     from .pipeline import focus_volume_of
 
     ref = grey.shape[0] // 2 if reference_index is None else int(reference_index)
+    from .fusion import sharpest_slice_image
+
     vol = focus_volume_of(grey, operator, window)
-    return estimate_depth(vol, np.asarray(z_um, np.float64), window=window, guide=grey[ref], images=grey,
+    guide = sharpest_slice_image(grey, vol)
+    return estimate_depth(vol, np.asarray(z_um, np.float64), window=window, guide=guide, images=grey,
                           degree=operator_degree(operator), repick_drift=repick_drift_for(operator, hdr)).depth
 
 

@@ -143,3 +143,17 @@ def all_in_focus(images, volume, result: DepthResult, *, softness: float = 1.0, 
     norm = np.maximum(wsum, tiny)
     out = acc / (norm[..., None] if acc.ndim == 3 else norm)
     return out.astype(np.float32)
+
+
+def sharpest_slice_image(images, volume) -> np.ndarray:
+    """Each pixel's value in its sharpest slice (the argmax of ``volume``): a quick all-in-focus image.
+
+    The depth fill's edge guide (:func:`hdrsff.focus.depth.fill_unreliable`): unlike any one slice of
+    the stack, it shows every part of the specimen in focus, so its edges are the specimen's edges
+    and not the defocused blur of the middle slice.  ``images`` (P, H, W) or (P, H, W, C) on the
+    volume's grid; returns float32 (H, W) or (H, W, C).
+    """
+    imgs = np.asarray(images)
+    idx = np.asarray(volume).argmax(axis=0)
+    sel = idx[None, ..., None] if imgs.ndim == 4 else idx[None]
+    return np.take_along_axis(imgs, sel, 0)[0].astype(np.float32)

@@ -24,7 +24,7 @@ from .errors import HdrsffError
 from .focus import focus_measure, get_operator
 from .focus.depth import DepthResult, estimate_depth, operator_degree, repick_drift_for
 from .focus.quadtree import quadtree_depth
-from .fusion import all_in_focus
+from .fusion import all_in_focus, sharpest_slice_image
 from .merge import merge_bracket
 from .response import Response, calibrate
 
@@ -272,7 +272,7 @@ def hdr_focus_images(hdr: HdrStage, tonemap: str = DEFAULT_TONEMAP) -> tuple[np.
     """(grey, colour) of an HDR stage: the images SFF measures, and the colour for the all-in-focus image.
 
     For the default ``local`` tone mapper SFF measures the log-encoded FS-LTMO output
-    (:func:`hdrsff.tonemap.local.sff_stack`: the same tone mapping with ``V = 1 + log10(Y)/4``
+    (:func:`hdrsff.tonemap.local.sff_stack`: the same tone mapping with ``V = 1 + log10(Y)/4``, not clipped at white,
     instead of the display gamma, which crushes the detail of dark regions); the display values
     are kept for the all-in-focus image.  Other tone mappers are measured on the luminance of
     their display values, as the paper's Table 2 does.
@@ -480,7 +480,7 @@ def reconstruct(
         focal-stack-coherent FS-LTMO, ``"none"`` measures focus on log radiance.
     response : Response or path, optional
         A saved camera response (``hdrsff calibrate``) to use instead of calibrating.
-    response_method : {"debevec", "robertson", "mitsunaga"}
+    response_method : {"debevec", "robertson", "mitsunaga", "slope"}
         Calibration method when no response is given.
     progress : callable(stage, done, total), optional
         Called as slices are processed.
@@ -531,7 +531,7 @@ def reconstruct(
 
         def register(images, **kw):
             al, motion["px"] = align_if_moving(images, still_px=align_still_px, model=align_model,
-                                               reference=stack.reference_index, **kw)
+                                               reference=stack.reference_index, report=motion, **kw)
             return al
 
         def register_radiance(radiance):
@@ -599,6 +599,14 @@ def reconstruct(
         seg_job = seg_pool.submit(segment_job)
         seg_pool.shutdown(wait=False)
     with timer("depth"):
+        # the fill's edge guide: every pixel of the focus images at its sharpest slice, on the output grid
+        if alignment is None or (hdr is None and colour is None):  # grey is on the output grid
+            guide_images = grey
+        else:  # the focus images, registered as the volume was
+            from .align import apply_alignment
+
+            guide_images = apply_alignment(grey, alignment, interpolation=2)  # cv2.INTER_CUBIC
+        ref = sharpest_slice_image(guide_images, volume)
         kw = dict(interpolation=interpolation, window=window, median=median, guide=ref)
         if threshold_db is not None:
             kw["threshold_db"] = threshold_db
@@ -660,6 +668,7 @@ def reconstruct(
         "align_model": align_model if alignment is not None else None,
         "align_motion_px": None if "px" not in motion else round(float(motion["px"]), 4),
         "align_still_px": align_still_px if align and P > 1 else None,
+        "align_reason": motion.get("reason") if align and P > 1 else None,
         "hdr": hdr is not None,
         "reference_slice": int(stack.reference_index),
     }

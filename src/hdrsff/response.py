@@ -611,29 +611,14 @@ DEFAULT_DEBEVEC_SAMPLES = 2000
 def _gsolve(z, log_t, smoothness):
     """Solve Debevec's system for one channel.  z: (N,P) uint8, log_t: (N,P).  Returns g (256,)."""
     w_lut = hat_weights()
-    w = w_lut[z]
-    keep = (w > 0).sum(axis=1) >= 2  # a sample seen in fewer than 2 usable exposures says nothing
-    z, log_t, w = z[keep], log_t[keep], w[keep]
-    n, p = z.shape
-    if n == 0:
+    if not ((w_lut[z] > 0).sum(axis=1) >= 2).any():  # a sample seen in fewer than 2 usable exposures says nothing
         raise ValueError("no sample is inside (0, 255) in two exposures: cannot calibrate")
-    rows_used = int((w > 0).sum())
     # Least squares over the unknowns [ln E_0 .. ln E_{N-1}, g(0) .. g(255)] of the rows
     #   data:       w_ij (g(Z_ij) - ln E_i) = w_ij ln t_ij
     #   scale:      g(128) = 0
     #   smoothness: lam w(z) (g(z-1) - 2 g(z) + g(z+1)) = 0,  z = 1..254
-    # by its normal equations.  Their ln E block is diagonal (D_i = sum_j w_ij^2), so it is eliminated
-    # exactly (Schur complement): (H_gg - B D^-1 B^T) g = c_g + B D^-1 f, a dense 256 x 256 system, with
-    # B[k, i] = sum_j [Z_ij = k] w_ij^2, f_i = -sum_j w_ij^2 ln t_ij, c_g[k] = sum_{Z_ij = k} w_ij^2 ln t_ij.
-    w2 = w * w
-    zf = z.ravel().astype(np.int64)
-    d = w2.sum(axis=1)
-    f = -(w2 * log_t).sum(axis=1)
-    b = np.zeros((N_VALUES, n))
-    np.add.at(b, (zf, np.repeat(np.arange(n), p)), w2.ravel())
-    h = np.diag(np.bincount(zf, weights=w2.ravel(), minlength=N_VALUES))
-    c = np.bincount(zf, weights=(w2 * log_t).ravel(), minlength=N_VALUES)
-    h[MID, MID] += 1.0
+    # by its normal equations, the ln E block eliminated exactly (_normal_system).
+    h, rhs, rows_used = _normal_system(z, log_t, w_lut)
     lam = float(smoothness) * math.sqrt(rows_used / (N_VALUES - 2))
     zz = np.arange(1, N_VALUES - 1)
     lap = np.zeros((zz.size, N_VALUES))
@@ -642,12 +627,151 @@ def _gsolve(z, log_t, smoothness):
     lap[np.arange(zz.size), zz] = -2.0 * ws
     lap[np.arange(zz.size), zz + 1] = ws
     h += lap.T @ lap
-    bd = b / d  # B D^-1 (every kept sample has d > 0)
-    g = np.linalg.solve(h - bd @ b.T, c + bd @ f)
+    g = np.linalg.solve(h, rhs)
     return g - g[MID]
 
 
-def calibrate_debevec(stacks, exposures_s, *, smoothness=None, n_samples=None, seed=0, mask=None) -> Response:
+SLOPE_FLOOR = 24
+"""Values below this carry no weight in the log-slope model (black level plus read noise of typical cameras)."""
+SLOPE_BASIS = 12
+SLOPE_SMOOTHNESS = 1.0
+
+
+def _normal_system(z, log_t, w_lut):
+    """Debevec's data term with the ``ln E`` block eliminated: (A, rhs, rows) such that the weighted
+    squared residual of a curve ``g`` (each pixel at its best ``ln E``) is ``g A g - 2 rhs g + const``;
+    ``A`` includes the scale row ``g(128) = 0``.  z: (N,P) uint8, log_t: (N,P), w_lut: (256,).
+
+    The normal equations' ln E block is diagonal (``D_i = sum_j w_ij^2``), so it is eliminated exactly
+    (Schur complement): ``A = H_gg - B D^-1 B^T``, ``rhs = c_g + B D^-1 f``, a dense 256 x 256 system,
+    with ``B[k, i] = sum_j [Z_ij = k] w_ij^2``, ``f_i = -sum_j w_ij^2 ln t_ij``,
+    ``c_g[k] = sum_{Z_ij = k} w_ij^2 ln t_ij``."""
+    w = w_lut[z]
+    keep = (w > 0).sum(axis=1) >= 2
+    z, log_t, w = z[keep], log_t[keep], w[keep]
+    n, p = z.shape
+    w2 = w * w
+    zf = z.ravel().astype(np.int64)
+    d = w2.sum(axis=1)
+    f = -(w2 * log_t).sum(axis=1)
+    b = np.zeros((N_VALUES, n))
+    np.add.at(b, (zf, np.repeat(np.arange(n), p)), w2.ravel())
+    h = np.diag(np.bincount(zf, weights=w2.ravel(), minlength=N_VALUES))
+    c = np.bincount(zf, weights=(w2 * log_t).ravel(), minlength=N_VALUES)
+    bd = b / np.maximum(d, 1e-300)
+    a = h - bd @ b.T
+    a[MID, MID] += 1.0
+    return a, c + bd @ f, int((w > 0).sum())
+
+
+def _bspline_basis(x, lo, hi, k):
+    """(len(x), k) uniform cubic B-spline basis on [lo, hi] (k >= 4), after Eilers & Marx 1996."""
+    nseg = k - 3
+    u = np.clip((np.asarray(x, np.float64) - lo) / (hi - lo) * nseg, 0.0, nseg - 1e-9)
+    i = np.floor(u).astype(np.intp)
+    t = u - i
+    w = np.stack([(1 - t) ** 3, 3 * t ** 3 - 6 * t ** 2 + 4, -3 * t ** 3 + 3 * t ** 2 + 3 * t + 1, t ** 3], 1) / 6.0
+    b = np.zeros((u.size, k))
+    for j in range(4):
+        b[np.arange(u.size), i + j] = w[:, j]
+    return b
+
+
+def _slope_integrator(lo, hi):
+    """(256, hi - lo) matrix S: ``g = S @ (1 / h)`` with ``h`` sampled at ``lo + 0.5 .. hi - 0.5``,
+    ``g(128) = 0``, and ``g`` continued with its end slopes outside ``[lo, hi]``."""
+    m = hi - lo
+    s = np.zeros((N_VALUES, m))
+    for z in range(N_VALUES):
+        zc = min(max(z, lo), hi)
+        if zc > MID:
+            s[z, MID - lo:zc - lo] = 1.0
+        elif zc < MID:
+            s[z, zc - lo:MID - lo] = -1.0
+    below = np.arange(lo)
+    s[below, 0] -= lo - below
+    above = np.arange(hi + 1, N_VALUES)
+    s[above, m - 1] += above - hi
+    return s
+
+
+def _fit_log_slope(a, rhs, lo, hi, lam, g0, k, iterations=30):
+    """Fit ``g`` through its log slope ``h(z) = dz/d ln X = 1/g'(z)``, a cubic P-spline of ``k``
+    coefficients on ``[lo, hi]`` with a third-difference penalty ``lam`` (null space: quadratic ``h``),
+    minimising ``g A g - 2 rhs g`` by Levenberg-Marquardt from the curve ``g0``."""
+    y = np.arange(lo, hi) + 0.5
+    bm = _bspline_basis(y, lo, hi, k)
+    s = _slope_integrator(lo, hi)
+    dm = np.diff(np.eye(k), 3, axis=0)
+    pen = lam * (dm.T @ dm)
+    h0 = 1.0 / np.maximum(np.diff(g0)[lo:hi], 1e-4)
+    c = np.linalg.lstsq(bm, h0, rcond=None)[0]
+    if np.any(bm @ c <= 0):
+        c = np.full(k, float(np.median(h0)))
+
+    def cost(cc):
+        hh = bm @ cc
+        if np.any(hh <= 0):
+            return np.inf, None
+        gg = s @ (1.0 / hh)
+        return gg @ a @ gg - 2.0 * rhs @ gg + cc @ pen @ cc, gg
+
+    f0, g = cost(c)
+    mu = 1e-4
+    for _ in range(iterations):
+        hh = bm @ c
+        jac = s @ (-(bm / (hh * hh)[:, None]))  # dg/dc
+        hess = jac.T @ a @ jac + pen
+        grad = jac.T @ (a @ g - rhs) + pen @ c
+        diag = np.diag(np.diag(hess) + 1e-12)
+        while True:
+            step = -np.linalg.solve(hess + mu * diag, grad)
+            f1, g1 = cost(c + step)
+            if f1 <= f0 or mu > 1e10:
+                break
+            mu *= 10.0
+        if not f1 <= f0:
+            break
+        done = f0 - f1 <= 1e-10 * abs(f0) + 1e-12
+        c, f0, g, mu = c + step, f1, g1, max(mu / 5.0, 1e-9)
+        if done:
+            break
+    return g
+
+
+def _gsolve_slope(z, log_t, smoothness, floor=SLOPE_FLOOR, k=SLOPE_BASIS, lam=SLOPE_SMOOTHNESS):
+    """The log-slope model for one channel: values ``>= floor`` fitted by :func:`_fit_log_slope`
+    (started from Debevec's curve), values below it follow Debevec's curve, joined at ``floor``."""
+    g0 = enforce_monotone(_gsolve(z, log_t, smoothness))
+    w = hat_weights()
+    w[:floor] = 0.0
+    used = z[(w[z] > 0).sum(axis=1) >= 2].ravel()
+    cnt = np.bincount(used[used >= floor], minlength=N_VALUES)  # values that carry weight
+    have = np.flatnonzero(cnt >= 3)
+    if have.size < 16 or have[-1] - have[0] < 32 or not have[0] < MID < have[-1]:
+        return g0  # too few values above the floor for the model: keep Debevec's curve
+    lo, hi = int(have[0]), int(min(have[-1], N_VALUES - 2))
+    a, rhs, rows = _normal_system(z, log_t, w)
+    g = _fit_log_slope(a, rhs, lo, hi, lam * rows, g0, k)
+    g = g - g[MID]
+    g[:lo] = g0[:lo] - g0[lo] + g[lo]
+    return g
+
+
+def _held_out_cost(z, log_t, g, floor=SLOPE_FLOOR):
+    """Weighted squared consistency residual of ``g`` on samples (values >= ``floor``, hat weights)."""
+    w = hat_weights()
+    w[:floor] = 0.0
+    a, rhs, _ = _normal_system(z, log_t, w)
+    a[MID, MID] -= 1.0
+    ww = w[z] ** 2
+    keep = (w[z] > 0).sum(axis=1) >= 2
+    const = (ww * log_t ** 2)[keep].sum() - (((ww * log_t).sum(1)) ** 2 / np.maximum(ww.sum(1), 1e-300))[keep].sum()
+    return float(g @ a @ g - 2.0 * rhs @ g + const)
+
+
+def calibrate_debevec(stacks, exposures_s, *, smoothness=None, n_samples=None, seed=0, mask=None,
+                      model="debevec") -> Response:
     """Recover the inverse response with Debevec & Malik's least squares (spec 1.1, 1.8).
 
     Minimises, per channel,
@@ -677,6 +801,11 @@ def calibrate_debevec(stacks, exposures_s, *, smoothness=None, n_samples=None, s
         Seed of the sample choice.
     mask : (H,W) bool or list of them, optional
         False on pixels that must not be sampled.
+    model : {"debevec", "slope"}
+        ``"debevec"`` (default): the system above.  ``"slope"``: :func:`_gsolve_slope`, the curve
+        parametrised by its log slope ``h = dz/d ln X`` (a P-spline whose penalty leaves gamma curves
+        with a black level and logistic-in-log S-curves unpenalised), fitted to values >=
+        :data:`SLOPE_FLOOR`; more accurate on such cameras, less on a sharp knee (docs/response.md).
 
     Returns
     -------
@@ -700,7 +829,11 @@ def calibrate_debevec(stacks, exposures_s, *, smoothness=None, n_samples=None, s
         raise ValueError("no usable sample: every pixel is clipped in all but one exposure")
     z = z[..., None] if z.ndim == 2 else z
     lt = _log_t_full(log_t, z.shape[0], z.shape[1])
-    g = np.stack([_gsolve(z[..., c], lt, lam) for c in range(z.shape[-1])], axis=1)
+    if model not in ("debevec", "slope"):
+        raise ValueError(f"unknown model {model!r}; choose 'debevec' or 'slope'")
+    solve = {"debevec": lambda zc: _gsolve(zc, lt, lam),
+             "slope": lambda zc: _gsolve_slope(zc, lt, lam)}[model]
+    g = np.stack([solve(z[..., c]) for c in range(z.shape[-1])], axis=1)
     return Response(enforce_monotone(g), method="debevec")
 
 
@@ -892,15 +1025,27 @@ def calibrate_mitsunaga(stacks, exposures_s, *, order=None, max_order=10, update
 
 
 # --------------------------------------------------------------------------------------------------
+def calibrate_slope(stacks, exposures_s, **kw) -> Response:
+    """:func:`calibrate_debevec` with ``model="slope"``: the curve's log slope as a smooth spline.
+
+    For brackets whose exposures barely overlap (3 stops apart), where Debevec's curve waves with
+    the bracket spacing; not for cameras whose response has a sharp knee (see ``docs/response.md``).
+    """
+    resp = calibrate_debevec(stacks, exposures_s, model="slope", **kw)
+    resp.method = "slope"
+    return resp
+
+
 METHODS = {
     "debevec": calibrate_debevec,
     "robertson": calibrate_robertson,
     "mitsunaga": calibrate_mitsunaga,
+    "slope": calibrate_slope,
 }
 
 
 def calibrate(stacks, exposures_s, method: str = "debevec", **kw) -> Response:
-    """Recover the camera response with ``method`` ("debevec", "robertson" or "mitsunaga").
+    """Recover the camera response with ``method`` ("debevec", "robertson", "mitsunaga" or "slope").
 
     ``stacks``: one (Q,H,W[,3]) uint8 bracket per focal slice; ``exposures_s``: (Q,) or (S,Q) seconds;
     other keywords go to the method's function.

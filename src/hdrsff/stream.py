@@ -41,7 +41,7 @@ from . import io as hio
 from ._threads import pmap
 from .errors import HdrsffError, InputError
 from .focus.depth import AUTO_HMAX
-from .pipeline import INTERPOLATIONS
+from .pipeline import ALIGN_STILL_PX, INTERPOLATIONS
 
 __all__ = ["StreamingDepth", "reconstruct_stream", "follow", "stack_slices"]
 
@@ -170,6 +170,10 @@ class StreamingDepth:
             # position -> fractional index (piecewise linear in z)
             sub = np.interp(mu.ravel(), pos, np.arange(p, dtype=np.float64)).reshape(mu.shape).astype(np.float32)
             sub = np.where(ok, sub, idx.astype(np.float32)).astype(np.float32)
+            from .focus import peak as _peak
+
+            if interpolation == "gauss" and _peak.EQUALISE and _peak.even_slices(pos):
+                sub, _ = _peak.equalise_offsets(sub, ok, p)  # as the batch fit (hdrsff.focus.peak)
         mean = (self.total / p).astype(np.float32)
         with np.errstate(divide="ignore", invalid="ignore"):
             r = 20.0 * np.log10(self.best / mean)
@@ -242,7 +246,8 @@ class StreamingDepth:
                 flat[j[ok].astype(np.intp) * npx + near[ok]] = self._neighbour(o).reshape(-1)[near[ok]]
 
             parallel(put, range(-n, n + 1))
-        sub_l, sig, amp, valid, centre_l = _fit(local, idx - start, interpolation, None, "auto", 1)
+        # the offsets are equalised on the whole map below, not on the window's (shifted) indices
+        sub_l, sig, amp, valid, centre_l = _fit(local, idx - start, interpolation, None, "auto", 1, equalise=False)
         # the bimodality test on the same window.  The samples not kept (near pixels only, 0 in the window)
         # lie beyond +-keep of the maximum: never between it and a candidate, and where the floor is >= 0
         # (focus measures are) their height above it, -floor <= 0, is never a peak and leaves a kept
@@ -255,6 +260,12 @@ class StreamingDepth:
                 flat[j * npx + near[out]] = low[out]
         sub = (sub_l + start).astype(np.float32)
         centre = (centre_l + start).astype(np.float32)
+        from .focus import peak as _peak
+
+        if interpolation == "gauss" and _peak.EQUALISE:  # as the batch fit (hdrsff.focus.peak)
+            inner = valid & (idx > 0) & (idx < p - 1)
+            sub, _ = _peak.equalise_offsets(sub, inner, p)
+            centre = np.where(inner, sub, centre).astype(np.float32)
         with ThreadPoolExecutor(1, thread_name_prefix="hdrsff-reliability") as ex:  # beside the bimodality test
             r_job = ex.submit(self._reliability, idx, centre, sig, np.where(valid, amp, np.float32(0)), window)
             bim = bimodal(local, idx - start, median=self.low)
@@ -578,7 +589,7 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
     # registration at <= 256 px: 3-4x cheaper than the batch's 512 px for the same depth (drifting screw,
     # 512 x 384, drift 10 px + 0.25 %/slice: depth RMSE 0.358 vs 0.366 z-steps over the covered pixels,
     # largest corner error 0.90 vs 0.79 px -- the chain has no stack-wide magnification fit either way)
-    registrar = PairRegistrar(model=align_model, max_size=STREAM_REGISTRATION_SIZE)
+    registrar = PairRegistrar(model=align_model, max_size=STREAM_REGISTRATION_SIZE, still_px=ALIGN_STILL_PX)
     disp_best = disp_before = disp_after = disp_last = None
     shape = channels = dtype = None
 
@@ -595,7 +606,7 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
                 f = aggregate_slice(f, focus_img, r, inv) if r > 0 else f
             # the halo test's window statistics, own grid (depth="batch": the batch estimator's)
             hm, hs = (None, None) if keep else halo_state.statistics(focus_img)
-        if align and k > 0:
+        if align and k > 0 and not _identity(m_k):
             with timer("align"):
                 shp = geom["shape"]
                 f = warp_slice(f, m_k, shp, interpolation=cv2.INTER_LINEAR, clip=False)
@@ -631,7 +642,8 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
 
     geom: dict = {}
     resp_box = [response]
-    prev_map = [np.eye(2, 3)]
+    prev_map = [np.eye(2, 3)]  # slice-0 grid -> the last slice, as used
+    raw_map = [np.eye(2, 3)]  # the same as registered
 
     calibrated = threading.Event()
 
@@ -679,7 +691,9 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
             lin = rad if rad is not None else np.power(plain[1], np.float32(2.2))
             m, info = registrar.push(lin) if align else (None, None)
             if m is not None:
-                prev_map[0] = (np.vstack([m, [0, 0, 1]]) @ np.vstack([prev_map[0], [0, 0, 1]]))[:2]
+                raw_map[0] = (np.vstack([m, [0, 0, 1]]) @ np.vstack([raw_map[0], [0, 0, 1]]))[:2]
+                # a still stack is not resampled: the chain is used from the slice it is found moving at
+                prev_map[0] = raw_map[0] if registrar.moving else np.eye(2, 3)
                 info = {"slice": k, "neighbour": k - 1,
                         **{a: b for a, b in info.items() if a in ("method", "cc", "note")}}
         return [(k, sl, rad, plain, prev_map[0].copy(), info)]
@@ -782,11 +796,12 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
                                      **({"sigma_range": FILL_SIGMA_RANGE} if adaptive else {}))
     # onto the reference slice's grid: slice-0 grid -> ref grid is maps[ref]^-1
     mats = np.stack(maps)
+    moved = align and not all(_identity(m) for m in mats)  # a still stack is not resampled
     to_ref = np.linalg.inv(np.vstack([mats[ref], [0, 0, 1]]))
     ref_maps = np.stack([(np.vstack([m, [0, 0, 1]]) @ to_ref)[:2] for m in mats])  # ref grid -> slice k
     with timer("align"):
         def onto_ref(img, interp):
-            return unwarp_slice(img, mats[ref], shape, interpolation=interp) if align and ref > 0 else img
+            return unwarp_slice(img, mats[ref], shape, interpolation=interp) if moved and ref > 0 else img
 
         depth = onto_ref(depth0, cv2.INTER_LINEAR)
         rel = onto_ref(rel, cv2.INTER_LINEAR)
@@ -798,7 +813,7 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
         idx_r = np.rint(onto_ref(idx.astype(np.float32), cv2.INTER_NEAREST)).astype(np.int32)
     if channels == 1:
         aif = aif[..., 0]
-    cov = coverage_mask(ref_maps, shape) if align else np.ones(shape, bool)
+    cov = coverage_mask(ref_maps, shape) if moved else np.ones(shape, bool)
     reliable &= cov
     mask = np.ones(shape, bool) if mask0 is None else onto_ref(mask0.astype(np.float32), cv2.INTER_NEAREST) > 0.5
     result = DepthResult(depth=depth.astype(np.float32), index=idx_r, subslice=sub_r.astype(np.float32),
@@ -812,7 +827,7 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
                    [hio.Slice(a.z_um, list(a.sources)) for a in arrived], int(shape[0]), int(shape[1]),
                    int(channels), np.dtype(dtype), kind="follow", z_from="stream")
     alignment = None
-    if align and P > 1:
+    if moved and P > 1:
         scale = np.array([float(np.sqrt(abs(np.linalg.det(m[:, :2])))) for m in ref_maps])
         c = np.array([(shape[1] - 1) / 2.0, (shape[0] - 1) / 2.0, 1.0])
         shift = np.array([m @ c - c[:2] for m in ref_maps])
@@ -830,12 +845,17 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
         "threshold_db": result.threshold_db, "segment": batch is not None and bool(segment),
         "response_method": None if response is not None else str(response_method).lower(),
         "align": alignment is not None,
-        "align_model": align_model if alignment is not None else None, "hdr": any(len(a.frames) > 1 for a in arrived),
+        "align_model": align_model if alignment is not None else None,
+        "align_reason": registrar.reason if align and P > 1 else None, "hdr": any(len(a.frames) > 1 for a in arrived),
         "tonemap": "local (streaming)", "reference_slice": int(ref),
     }
     return Reconstruction(depth=result.depth, reliability=result.reliability, mask=mask,
                           all_in_focus=aif.astype(np.float32), result=result, stack=st, params=params,
                           timings=timer.t, hdr=None, alignment=alignment)
+
+
+def _identity(m) -> bool:
+    return bool(np.array_equal(np.asarray(m), np.eye(2, 3)))
 
 
 def _batch_depth(fmaps, images, maps, z, op_name: str, window: int, guide, hdr: bool, *, interpolation="gauss",

@@ -507,11 +507,16 @@ def test_halo_repick_finds_the_mould_under_the_fingers_halo(chip_small, operator
 
 
 @pytest.mark.parametrize("operator,uniform", [("GRA3", True), ("HISR", False), ("SML", True)])
-def test_halo_repick_test_equals_a_second_full_pass(chip_small, operator, uniform):
+def test_halo_repick_test_equals_a_second_full_pass(chip_small, operator, uniform, monkeypatch):
     """``estimate_depth`` re-tests the re-picked peaks on the pixels that differ from its first pass
     only; the reference is the plain definition: a whole second pass of the tests (``_finish``
-    without the halo gate) over the volume with the halo slices of the re-picked curves lowered."""
+    without the halo gate) over the volume with the halo slices of the re-picked curves lowered.
+    (The offsets' equalisation, :mod:`hdrsff.focus.peak`, maps the final offsets of a pass as a whole,
+    so it is off here: the passes are compared before it.)"""
+    import hdrsff.focus.peak as PK
     from hdrsff.pipeline import focus_volume_of
+
+    monkeypatch.setattr(PK, "EQUALISE", False)
 
     grey, t = chip_small
     vol = focus_volume_of(grey, operator, 9)

@@ -34,6 +34,7 @@ import cv2
 import numpy as np
 
 from .._threads import parallel
+from . import peak as _peak
 
 __all__ = [
     "DepthResult",
@@ -433,11 +434,15 @@ _FIT_COLUMNS = 1 << 17
 temporaries, a few tens of MB, stay well below the volume's size)."""
 
 
-def _fit(volume: np.ndarray, index, method: str, z, support, step, *, half=None, stash: dict | None = None):
+def _fit(volume: np.ndarray, index, method: str, z, support, step, *, half=None, stash: dict | None = None,
+         equalise: bool | None = None):
     """Core of :func:`interpolate_peak`: returns (subslice, sigma, amplitude, valid, centre).
 
     ``half``: the adaptive half-width map, when the caller has it (``support="auto"`` only);
-    ``stash``: a dict that receives the three-point width map ``"width"`` and ``"half"``."""
+    ``stash``: a dict that receives the three-point width map ``"width"`` and ``"half"``;
+    ``equalise``: equalise the fractional offsets of the ``"gauss"`` fit (:mod:`.peak`; uniform
+    slices only).  :func:`_finish` equalises the final offsets itself (after the halo re-pick), so
+    the default is off here."""
     p, h, w = volume.shape
     index = np.asarray(index)
     if index.shape != (h, w):
@@ -499,6 +504,11 @@ def _fit(volume: np.ndarray, index, method: str, z, support, step, *, half=None,
                           np.where(mu > pos[-1], np.float32(p - 1) + (mu - pos[-1]) / e1, sub))
     sub = np.where(ok & np.isfinite(sub), sub, index.astype(np.float32))
     centre = np.where(ok & np.isfinite(centre), centre, sub)
+    if method == "gauss" and equalise and _peak.even_slices(pos):
+        # the periodic bias of the fitted offset (hdrsff.focus.peak): peaks off the stack ends only
+        inner = ok & (index > 0) & (index < p - 1)
+        sub, _ = _peak.equalise_offsets(sub, inner, p)
+        centre = np.where(inner, sub, centre)
     centre = np.clip(centre, -END_MARGIN, p - 1 + END_MARGIN).astype(np.float32)
     sub = np.clip(sub, 0, p - 1).astype(np.float32)
     if z is None:
@@ -1495,6 +1505,12 @@ def _finish(volume, z, index, *, interpolation, window, median, threshold_db, fi
                                               peak_floor_db=peak_floor_db, end_prominence=end_prominence,
                                               bimodal_ratio=bimodal_ratio, degree=degree)
                     sub = np.where(repicked, sub_r, sub).astype(np.float32)
+    if interpolation == "gauss" and _peak.EQUALISE and p >= 3 and _peak.even_slices(zz):
+        # the periodic bias of the fitted offset (hdrsff.focus.peak), once on the final offsets
+        inner = valid & (index > 0) & (index < p - 1)
+        if repicked is not None:
+            inner = inner | repicked
+        sub, _ = _peak.equalise_offsets(sub, inner, p)
     depth = index_to_z(sub, zz)
     if fill:
         depth = fill_unreliable(depth, reliable, guide, sigma_range=FILL_SIGMA_RANGE, median=median,

@@ -3,12 +3,15 @@
 :func:`simulate` chains the physical stages in their real order:
 
 1. :func:`~.specimens.make_specimen` -- height, albedo, specular strength, roughness, mask;
-2. :func:`~.optics.coaxial_radiance` -- light leaving the in-focus surface under coaxial light;
+2. :func:`~.optics.coaxial_radiance` (or :func:`~.optics.ring_radiance`, ``light="ring"``) --
+   light leaving the in-focus surface;
 3. per slice z_p: :class:`~.optics.BlurLadder` -- thin-lens defocus, sigma = kappa·|z_p - h|
-   (simblur, ``shared/spec/focus_measures.md`` §5.1), then an optional per-slice affine warp
-   (the hook for stage drift / focus-dependent magnification). The result is the true
-   irradiance reaching the sensor, kept as :attr:`Acquisition.radiance`;
-4. :class:`~.camera.Camera` -- exposure, shot + read noise, response curve, 8-bit quantisation:
+   (simblur, ``shared/spec/focus_measures.md`` §5.1; or the uniform disc of radius 2 sigma,
+   ``psf="pillbox"``), then an optional per-slice affine warp (the hook for stage drift /
+   focus-dependent magnification), then the lens's vignetting (``vignetting``). The result is
+   the true irradiance reaching the sensor, kept as :attr:`Acquisition.radiance`;
+4. :class:`~.camera.Camera` -- pixel gain non-uniformity (``prnu``), exposure, shot + read noise,
+   response curve (``response``), pedestal (``black_level``), quantisation (``bits``):
    either an exposure bracket at every slice (HDR-SFF, ``mode="bracket"``) or one frame per slice
    at the exposure the camera's own meter picks (plain SFF, ``mode="auto"``).
 
@@ -31,12 +34,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .camera import Camera
-from .optics import BlurLadder, coaxial_radiance, defocus_sigma, drift_affines, surface_cos, warp_affine
+from .camera import RESPONSE_SHAPES, Camera
+from .optics import (LIGHTS, PSFS, BlurLadder, coaxial_radiance, defocus_sigma, drift_affines, ring_radiance,
+                     surface_cos, vignetting_map, warp_affine)
 from .specimens import Specimen, default_pixel_um, make_specimen
 
 __all__ = ["Acquisition", "simulate", "write_acquisition", "DEFAULT_EXPOSURES_S", "REFERENCE_EXPOSURE_S",
-           "HIGHLIGHT_EXPOSURE_S", "LAMPS",
+           "HIGHLIGHT_EXPOSURE_S", "LAMPS", "bracket_exposures",
            "metering_weights"]
 
 REFERENCE_EXPOSURE_S = 0.01
@@ -62,6 +66,25 @@ HIGHLIGHT_HEADROOM_STOPS = 1.0
 
 LAMPS = ("highlights", "centre")
 
+
+def bracket_exposures(n_exposures: int = 5, stops: float = 2.0, shortest_s: float | None = None) -> tuple[float, ...]:
+    """An exposure bracket: ``n_exposures`` times ``stops`` stops apart, from ``shortest_s`` up
+    (default :data:`HIGHLIGHT_EXPOSURE_S`, where the default lamp exposes the highlights).
+
+    ``bracket_exposures(5, 2)`` is :data:`DEFAULT_EXPOSURES_S`; the brief's range is 3-7 exposures,
+    1-3 stops apart (any n >= 1 and stops > 0 are accepted).
+    """
+    n = int(n_exposures)
+    if n < 1 or n != n_exposures:
+        raise ValueError(f"n_exposures must be a positive integer, got {n_exposures}")
+    st = float(stops)
+    if not (np.isfinite(st) and st > 0):
+        raise ValueError(f"stops must be > 0, got {stops}")
+    t0 = HIGHLIGHT_EXPOSURE_S if shortest_s is None else float(shortest_s)
+    if not (np.isfinite(t0) and t0 > 0):
+        raise ValueError(f"shortest_s must be > 0, got {shortest_s}")
+    return tuple(t0 * 2.0 ** (st * k) for k in range(n))
+
 _LUMA = np.array([0.299, 0.587, 0.114], dtype=np.float32)
 
 
@@ -74,7 +97,8 @@ class Acquisition:
     z_um : (P,) stage positions in µm, increasing.
     exposures_s : exposure times in seconds: (Q,) for ``mode="bracket"`` (the same bracket at every
         slice), (P,) for ``mode="auto"`` (one auto-exposed frame per slice). See :meth:`exposure`.
-    frames : ``frames[p][q]`` uint8 image (H, W) or (H, W, 3) RGB of slice p, exposure q.
+    frames : ``frames[p][q]`` image (H, W) or (H, W, 3) RGB of slice p, exposure q: uint8, or uint16
+        codes 0 .. 2**bits - 1 for a camera of more than 8 bits.
     radiance : (P, H, W[, 3]) float32 true irradiance reaching the sensor at each slice (after
         defocus, before the camera): ``frames[p][q] == camera.expose(radiance[p], t_pq)``, and with
         noise off ``frames[p][q] == round(255 · f(radiance[p] · t_pq))``.
@@ -83,6 +107,10 @@ class Acquisition:
     mode : ``"bracket"`` or ``"auto"``.
     kappa_px_per_um : defocus blur growth (sigma in px per µm of defocus).
     params : every parameter of the simulation (written to ``truth/scene.json``).
+    vignetting : (H, W) float32 relative irradiance of the lens's vignetting (already in
+        ``radiance``), or None.
+    pixel_gain : (H, W) float32 fixed per-pixel gain of the sensor (PRNU), or None:
+        ``frames[p][q] == camera.expose(radiance[p], t_pq, rng, gain=pixel_gain)``.
     """
 
     z_um: np.ndarray
@@ -94,6 +122,17 @@ class Acquisition:
     mode: str = "bracket"
     kappa_px_per_um: float = 0.0
     params: dict = field(default_factory=dict)
+    vignetting: np.ndarray | None = None
+    pixel_gain: np.ndarray | None = None
+
+    @property
+    def flat_field(self) -> np.ndarray | None:
+        """(H, W) float32 vignetting x pixel gain: what a flat-field calibration would measure
+        (None when both are uniform)."""
+        if self.vignetting is None and self.pixel_gain is None:
+            return None
+        v = np.ones(self.specimen.shape, np.float32) if self.vignetting is None else self.vignetting
+        return (v * (1.0 if self.pixel_gain is None else self.pixel_gain)).astype(np.float32)
 
     @property
     def n_slices(self) -> int:
@@ -154,9 +193,10 @@ def _area_specimen(fine: Specimen, ss: int, pixel_um: float) -> Specimen:
         return cv2.resize(np.ascontiguousarray(x, np.float32), (W, H), interpolation=cv2.INTER_AREA)
 
     mat = None if fine.material is None else np.ascontiguousarray(fine.material[::ss, ::ss])
+    patch = None if fine.textureless is None else area(fine.textureless.astype(np.float32)) >= 0.5
     return Specimen(fine.name, area(fine.height_um), area(fine.albedo), area(fine.specular), area(fine.roughness),
                     area(fine.mask.astype(np.float32)) >= 0.5, pixel_um=float(pixel_um), material=mat,
-                    materials=fine.materials, params=dict(fine.params, supersample=ss))
+                    materials=fine.materials, params=dict(fine.params, supersample=ss), textureless=patch)
 
 
 def simulate(name: str = "screw", *, height: int = 384, width: int = 512, n_slices: int = 14,
@@ -167,12 +207,18 @@ def simulate(name: str = "screw", *, height: int = 384, width: int = 512, n_slic
              metering: str = "centre", lamp: str = "highlights", blur: str = "gather",
              camera: Camera | None = None, slice_affine=None,
              drift_px: float = 0.0, magnification: float = 0.0,
-             specimen: Specimen | None = None, supersample: int = 1) -> Acquisition:
+             specimen: Specimen | None = None, supersample: int = 1,
+             n_exposures: int | None = None, stops: float | None = None,
+             response: str = "gamma", black_level: float = 0.0, bits: int = 8,
+             vignetting: float = 0.0, prnu: float = 0.0,
+             light: str = "coaxial", ring_angle_deg: float = 35.0, ring_width_deg: float = 10.0,
+             psf: str = "gaussian", textureless=None) -> Acquisition:
     """Simulate a microscope acquisition of specimen ``name``.
 
     Parameters
     ----------
-    name : one of :data:`~.specimens.SPECIMENS` (``screw``, ``letter``, ``chip``, ``dome``).
+    name : one of :data:`~.specimens.ALL_SPECIMENS` (``screw``, ``letter``, ``chip``, ``dome``, and
+        the extra ``slanted`` plane and ``sphere``).
     height, width : image size in pixels (the field of view stays 1024 µm wide unless ``pixel_um``).
     n_slices : number of focus positions P (>= 3), evenly spaced over ``z_range_um``.
     exposures : bracket exposure times in seconds (``mode="bracket"``); default
@@ -224,6 +270,31 @@ def simulate(name: str = "screw", *, height: int = 384, width: int = 512, n_slic
         Laplacian energy of white noise at half a pixel) -- a defocus cue that a real stage
         drift does not give.  The truth (``specimen``) is the fine specimen's maps averaged over
         the camera pixels.  Compare stacks with and without drift at the same ``supersample``.
+    n_exposures, stops : build the bracket with :func:`bracket_exposures` instead of giving
+        ``exposures``: ``n_exposures`` times (default 5) ``stops`` stops apart (default 2), from
+        :data:`HIGHLIGHT_EXPOSURE_S` up (the default bracket is ``n_exposures=5, stops=2``).
+    response : the camera's response shape (:data:`~.camera.RESPONSE_SHAPES`): ``"gamma"``
+        (default: sRGB gamma with a soft shoulder), ``"s_curve"`` (logistic in log exposure),
+        ``"knee"`` (linear with a knee) or ``"linear"``; see :class:`~.camera.Camera`.
+    black_level : pedestal in DN added to every code (e.g. 8-16 for 8 bits), in codes of ``bits``
+        bits (the files of a 10-14 bit camera hold them left-justified); default 0.
+    bits : output bit depth, 8 (uint8, default), 10, 12, 14 or 16 (uint16 frames holding the codes
+        0 .. 2**bits - 1; :func:`write_acquisition` writes them left-justified in 16-bit PNGs).
+    vignetting : cos^4 vignetting strength, the relative irradiance lost at the image corners
+        (:func:`~.optics.vignetting_map`; 0.3 = corners at 70 %); default 0.
+    prnu : photo-response non-uniformity, the rms of the sensor's fixed per-pixel gain (0.01 =
+        1 %); default 0. The pattern depends on ``seed`` only, so it is the same in both modes.
+    light : ``"coaxial"`` (default) or ``"ring"`` (:func:`~.optics.ring_radiance`: light from an
+        annulus at ``ring_angle_deg`` from the axis, ``ring_width_deg`` wide).
+    psf : defocus PSF, ``"gaussian"`` (default, simblur) or ``"pillbox"`` (uniform disc of radius
+        2 sigma: the same second moment and radius-vs-defocus law).
+    textureless : None, True or a fractional box (x0, y0, x1, y1): a patch without texture
+        (:func:`~.specimens.make_specimen`); the truth marks it (``specimen.textureless``).
+
+    Camera options (``response``, ``black_level``, ``bits``, ``prnu``) build the default camera;
+    with ``camera`` given they must keep their defaults. Every option works in both modes, so each
+    setting has its plain-SFF counterpart (``mode="auto"``, same seed: the same specimen, radiance
+    and pixel gain).
 
     Returns
     -------
@@ -231,6 +302,17 @@ def simulate(name: str = "screw", *, height: int = 384, width: int = 512, n_slic
     """
     if blur not in ("gather", "scatter"):
         raise ValueError(f"blur must be 'gather' or 'scatter', got {blur!r}")
+    if psf not in PSFS:
+        raise ValueError(f"psf must be one of {', '.join(PSFS)}, got {psf!r}")
+    if light not in LIGHTS:
+        raise ValueError(f"light must be one of {', '.join(LIGHTS)}, got {light!r}")
+    if response not in RESPONSE_SHAPES:
+        raise ValueError(f"response must be one of {', '.join(RESPONSE_SHAPES)}, got {response!r}")
+    vignetting_map((2, 2), vignetting)  # checks the strength before the (slow) rendering
+    if n_exposures is not None or stops is not None:
+        if exposures is not DEFAULT_EXPOSURES_S:
+            raise ValueError("give either exposures or n_exposures/stops, not both")
+        exposures = bracket_exposures(5 if n_exposures is None else n_exposures, 2.0 if stops is None else stops)
     if mode not in ("bracket", "auto"):
         raise ValueError(f"mode must be 'bracket' or 'auto', got {mode!r}")
     n_slices = int(n_slices)
@@ -244,8 +326,14 @@ def simulate(name: str = "screw", *, height: int = 384, width: int = 512, n_slic
             raise ValueError(f"exposures must be distinct, got {list(expo)}")
     if noise < 0:
         raise ValueError(f"noise must be >= 0, got {noise}")
+    cam_kw = dict(response_shape=response, black_level=float(black_level), bits=int(bits), prnu=float(prnu))
     if camera is None:
-        camera = Camera(noise=float(noise))
+        camera = Camera(noise=float(noise), **cam_kw)
+    elif (response, black_level, bits, prnu) != ("gamma", 0.0, 8, 0.0):
+        raise ValueError("response, black_level, bits and prnu build the default camera; set them on the "
+                         "given camera instead")
+    if textureless is not None and specimen is not None:
+        raise ValueError("textureless is applied when the specimen is built; do not pass specimen")
 
     ss = int(supersample)
     if ss < 1 or ss != supersample:
@@ -254,12 +342,13 @@ def simulate(name: str = "screw", *, height: int = 384, width: int = 512, n_slic
         raise ValueError("supersample > 1 builds its own specimen on the fine grid; do not pass specimen")
     if ss == 1:
         spec = specimen if specimen is not None else make_specimen(
-            name, height=height, width=width, seed=seed, relief_um=relief_um, pixel_um=pixel_um)
+            name, height=height, width=width, seed=seed, relief_um=relief_um, pixel_um=pixel_um,
+            textureless=textureless)
         fine = spec
     else:
         p_um = float(default_pixel_um(int(width)) if pixel_um is None else pixel_um)
         fine = make_specimen(name, height=int(height) * ss, width=int(width) * ss, seed=seed, relief_um=relief_um,
-                             pixel_um=p_um / ss)
+                             pixel_um=p_um / ss, textureless=textureless)
         spec = _area_specimen(fine, ss, p_um)
     name = spec.name
     H, W = spec.shape
@@ -268,9 +357,14 @@ def simulate(name: str = "screw", *, height: int = 384, width: int = 512, n_slic
     # --- light leaving the in-focus surface (on the render grid)
     cos_t = surface_cos(fine.height_um, fine.pixel_um)
     tints = fine.tints() if colour else (None, None)
-    scene = coaxial_radiance(fine.albedo, fine.specular, fine.roughness, cos_t, irradiance=1.0,
-                             illum_na=illum_na, specular_gain=specular_gain,
-                             diffuse_tint=tints[0], specular_tint=tints[1])
+    if light == "ring":
+        scene = ring_radiance(fine.albedo, fine.specular, fine.roughness, cos_t, irradiance=1.0,
+                              ring_angle_deg=ring_angle_deg, ring_width_deg=ring_width_deg,
+                              specular_gain=specular_gain, diffuse_tint=tints[0], specular_tint=tints[1])
+    else:
+        scene = coaxial_radiance(fine.albedo, fine.specular, fine.roughness, cos_t, irradiance=1.0,
+                                 illum_na=illum_na, specular_gain=specular_gain,
+                                 diffuse_tint=tints[0], specular_tint=tints[1])
     if irradiance is not None and not float(irradiance) > 0:
         raise ValueError(f"irradiance must be > 0, got {irradiance}")
 
@@ -290,7 +384,7 @@ def simulate(name: str = "screw", *, height: int = 384, width: int = 512, n_slic
         raise ValueError(f"kappa must be >= 0, got {kappa}")
     hf, kf = fine.height_um, kappa * ss  # the render grid: its heights, blur in its pixels
     max_sigma = kf * max(float(np.max(np.abs(z[0] - hf))), float(np.max(np.abs(z[-1] - hf))))
-    ladder = BlurLadder.build(scene, max_sigma)
+    ladder = BlurLadder.build(scene, max_sigma, psf=psf)
     if drift_px or magnification:
         if slice_affine is not None:
             raise ValueError("give either slice_affine or drift_px/magnification, not both")
@@ -316,6 +410,10 @@ def simulate(name: str = "screw", *, height: int = 384, width: int = 512, n_slic
             r = cv2.resize(r, (W, H), interpolation=cv2.INTER_AREA)
         radiance[p] = r
     del ladder, scene
+    vig = vignetting_map((H, W), vignetting)
+    if vig is not None:                  # the lens's falloff, fixed to the camera (after any drift)
+        radiance *= vig[None, :, :, None] if radiance.ndim == 4 else vig[None]
+    gain = camera.gain_map((H, W), seed)
 
     # --- lamp: everything so far is linear in the lamp irradiance E (radiance computed at E = 1)
     lamp_default = irradiance is None
@@ -343,14 +441,16 @@ def simulate(name: str = "screw", *, height: int = 384, width: int = 512, n_slic
     frames = []
     if mode == "bracket":
         for p in range(n_slices):
-            frames.append([camera.expose(radiance[p], t, rng) for t in expo])
+            frames.append([camera.expose(radiance[p], t, rng, gain=gain) for t in expo])
         exposures_s = expo
     else:
         ts = []
         for p in range(n_slices):
-            t = camera.auto_exposure(radiance[p], weights)
+            # the meter sees the irradiance through the sensor's gain (exactly the radiance without PRNU)
+            t = camera.auto_exposure(radiance[p] if gain is None else radiance[p] * (
+                gain[..., None] if radiance.ndim == 4 else gain), weights)
             ts.append(t)
-            frames.append([camera.expose(radiance[p], t, rng)])
+            frames.append([camera.expose(radiance[p], t, rng, gain=gain)])
         exposures_s = np.asarray(ts, dtype=np.float64)
 
     params = dict(
@@ -363,14 +463,35 @@ def simulate(name: str = "screw", *, height: int = 384, width: int = 512, n_slic
         metering=metering if mode == "auto" else None,
         camera=dict(full_well_e=camera.full_well, read_noise_e=camera.read_noise, bits=camera.bits,
                     x_white=camera.x_white, black=camera.black, noise=camera.noise,
-                    response="sRGB(max(u - black, 0) / (1 - black)), u = X (1 + X/x_white^2) / (1 + X), "
-                             "X = radiance * exposure_s"),
+                    response=camera.description()),
         slice_affine=None if slice_affine is None else slice_affine.tolist(),
         supersample=ss,
         specimen_params=spec.params,
     )
+    # the widened settings, recorded where they differ from the defaults (absent = default), so that
+    # a default run's scene.json stays as it was
+    if camera.response_shape != "gamma":
+        params["camera"].update(response_shape=camera.response_shape, s_curve_stops=camera.s_curve_stops,
+                                knee_exposure=camera.knee_exposure, knee_value=camera.knee_value)
+    if camera.black_level > 0:
+        params["camera"]["black_level_dn"] = camera.black_level
+    if camera.prnu > 0:
+        params["camera"]["prnu"] = camera.prnu
+    if camera.bits > 8:
+        params["camera"]["file_code_shift"] = 16 - camera.bits
+    extra = dict(light=(light, "coaxial"), psf=(psf, "gaussian"), vignetting=(float(vignetting), 0.0))
+    for k, (v, default) in extra.items():
+        if v != default:
+            params[k] = v
+    if light == "ring":
+        params.update(ring_angle_deg=float(ring_angle_deg), ring_width_deg=float(ring_width_deg))
+    if n_exposures is not None or stops is not None:
+        params["bracket"] = dict(n_exposures=len(expo), stops=2.0 if stops is None else float(stops))
+    if spec.textureless is not None:
+        params["textureless"] = spec.params.get("textureless_box")
     return Acquisition(z_um=z, exposures_s=exposures_s, frames=frames, radiance=radiance, specimen=spec,
-                       camera=camera, mode=mode, kappa_px_per_um=kappa, params=params)
+                       camera=camera, mode=mode, kappa_px_per_um=kappa, params=params, vignetting=vig,
+                       pixel_gain=gain)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -394,18 +515,35 @@ def _json_default(o):
     raise TypeError(type(o))
 
 
+def _file_codes(codes: np.ndarray, bits: int) -> np.ndarray:
+    """Codes as written to a file: 8 and 16 bits as they are, 10-14 bits left-justified in 16."""
+    if bits in (8, 16):
+        return codes
+    c = np.asarray(codes)
+    return np.left_shift(c, np.array(16 - bits, dtype=c.dtype))  # stays in the dtype: 4095 << 4 = 65520
+
+
 def write_acquisition(acq: Acquisition, out_dir, *, overwrite: bool = False) -> Path:
     """Write ``acq`` to ``out_dir`` like a real acquisition, plus the ground truth.
 
     Layout::
 
         out_dir/manifest.csv            file,z_um,exposure_s  (shared/spec/formats.md)
-        out_dir/frames/zPP_eQ.png       8-bit frames (grey or RGB)
+        out_dir/frames/zPP_eQ.png       8-bit frames (grey or RGB); with ``bits`` > 8, 16-bit PNGs
+                                        holding the codes left-justified (code << (16 - bits)),
+                                        as 16-bit exports of 10-14 bit sensors do
         out_dir/truth/height_um.tiff    float32 true height map (µm)
         out_dir/truth/mask.png          255 = specimen
         out_dir/truth/radiance.tiff     float32 (P, H, W[, 3]) irradiance at the sensor per slice
-        out_dir/truth/response.csv      the true camera response: value,exposure (formats.md)
+        out_dir/truth/response.csv      the true camera response: value,exposure (formats.md), one
+                                        row per code the camera makes, values as in the files
         out_dir/truth/scene.json        every parameter, the seed, the pixel size
+
+    and, only where the option is used::
+
+        out_dir/truth/textureless.png   255 = inside the textureless patch
+        out_dir/truth/vignetting.tiff   float32 (H, W) relative irradiance of the vignetting
+        out_dir/truth/pixel_gain.tiff   float32 (H, W) the sensor's fixed per-pixel gain (PRNU)
 
     Everything is written to a temporary sibling folder that is renamed into place at the end, so
     a failed run leaves nothing half written. An existing non-empty ``out_dir`` is an error unless
@@ -430,7 +568,7 @@ def write_acquisition(acq: Acquisition, out_dir, *, overwrite: bool = False) -> 
         for p in range(acq.n_slices):
             for q in range(acq.n_exposures):
                 fname = acq.frame_name(p, q)
-                _write_png(tmp / fname, acq.frames[p][q])
+                _write_png(tmp / fname, _file_codes(acq.frames[p][q], acq.camera.bits))
                 rows.append((fname, f"{acq.z_um[p]:.3f}", f"{acq.exposure(p, q):.9g}"))
         with open(tmp / "manifest.csv", "w", newline="") as fh:
             w = csv.writer(fh, lineterminator="\n")
@@ -443,6 +581,7 @@ def write_acquisition(acq: Acquisition, out_dir, *, overwrite: bool = False) -> 
         tifffile.imwrite(tmp / "truth" / "radiance.tiff", acq.radiance.astype(np.float32),
                          photometric="rgb" if colour else "minisblack")
         table = acq.camera.response_table()
+        table[:, 0] = _file_codes(table[:, 0].astype(np.int64), acq.camera.bits)
         with open(tmp / "truth" / "response.csv", "w", newline="") as fh:
             w = csv.writer(fh, lineterminator="\n")
             if colour:
@@ -451,11 +590,19 @@ def write_acquisition(acq: Acquisition, out_dir, *, overwrite: bool = False) -> 
             else:
                 w.writerow(["value", "exposure"])
                 w.writerows([(int(v), f"{e:.9g}") for v, e in table])
+        truth = dict(height="truth/height_um.tiff", mask="truth/mask.png",
+                     radiance="truth/radiance.tiff", response="truth/response.csv")
+        if spec.textureless is not None:
+            _write_png(tmp / "truth" / "textureless.png", np.where(spec.textureless, 255, 0).astype(np.uint8))
+            truth["textureless"] = "truth/textureless.png"
+        for key, arr in (("vignetting", acq.vignetting), ("pixel_gain", acq.pixel_gain)):
+            if arr is not None:
+                tifffile.imwrite(tmp / "truth" / f"{key}.tiff", arr.astype(np.float32))
+                truth[key] = f"truth/{key}.tiff"
         scene = dict(acq.params, hdrsff_version=__version__,
                      units=dict(z="µm", height="µm", exposure="s", pixel="µm",
                                 radiance="relative: camera exposure X = radiance * exposure_s"),
-                     truth=dict(height="truth/height_um.tiff", mask="truth/mask.png",
-                                radiance="truth/radiance.tiff", response="truth/response.csv"),
+                     truth=truth,
                      specimen_fraction=float(spec.mask.mean()))
         with open(tmp / "truth" / "scene.json", "w", encoding="utf-8") as fh:
             json.dump(scene, fh, indent=2, default=_json_default, ensure_ascii=False)

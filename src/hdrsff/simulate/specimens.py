@@ -23,6 +23,21 @@ Specimens (the paper's reference specimens, scaled to a microscope's field):
 * ``dome`` -- a smooth lapped-steel half-ellipsoid (height 200 µm, base radius 340 µm) on the
   black anodised stage.
 
+Extra specimens (:data:`EXTRA_SPECIMENS`; not in :data:`SPECIMENS`, the paper's reference set):
+
+* ``slanted`` -- a tilted flat of matte ground ceramic (slopes 0.15 along x and 0.03 along y,
+  ~176 µm over the field, so it spans every slice of the default sweep) with a fine, broadband
+  albedo texture and no micro-relief: the truth is exactly the plane, every fractional position
+  between two slices occurs, and the sub-slice peak bias can be measured against it.
+* ``sphere`` -- a satin steel ball seen as a spherical cap (sphere radius 450 µm, cap height
+  180 µm, base radius 360 µm) on the black anodised stage: a smooth, doubly curved surface whose
+  radiance falls by decades from the top to the rim.
+
+Textureless patches (``make_specimen(..., textureless=...)``): inside a box of the field every map
+is set to its material's base value (no albedo, specular or roughness texture) and the
+micro-relief is removed, so shape-from-focus has no support there; the truth (height map, with
+the relief removed there) stays exact. :attr:`Specimen.textureless` marks the patch.
+
 Texture exists on every surface (turning marks, plastic grain and print half-tone, die patterning,
 lapping marks): it modulates the diffuse albedo, the specular strength, the roughness, and the
 surface itself through a micro-relief (0.05-0.2 µm rms, at most ~1 µm, far below a slice
@@ -36,9 +51,19 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-__all__ = ["SPECIMENS", "MATERIALS", "Specimen", "make_specimen", "default_pixel_um"]
+__all__ = ["SPECIMENS", "EXTRA_SPECIMENS", "ALL_SPECIMENS", "MATERIALS", "Specimen", "make_specimen",
+           "default_pixel_um", "DEFAULT_TEXTURELESS_BOX"]
 
 SPECIMENS: tuple[str, ...] = ("screw", "letter", "chip", "dome")
+"""The paper's reference specimens."""
+
+EXTRA_SPECIMENS: tuple[str, ...] = ("slanted", "sphere")
+"""Specimens with a simple exact geometry, for measuring biases (slanted plane) and smooth HDR (sphere)."""
+
+ALL_SPECIMENS: tuple[str, ...] = SPECIMENS + EXTRA_SPECIMENS
+
+DEFAULT_TEXTURELESS_BOX = (0.55, 0.25, 0.85, 0.75)
+"""``textureless=True``: the box (x0, y0, x1, y1), as fractions of the image width and height."""
 
 REFERENCE_FIELD_UM = (1024.0, 768.0)
 """Field of view (width, height) in µm that the specimens are designed for."""
@@ -55,6 +80,8 @@ MATERIALS: dict[str, tuple[float, float, float, tuple, tuple]] = {
     "silicon":     (0.080, 0.33, 0.025, (0.80, 0.95, 1.25), (0.95, 1.00, 1.05)),
     "aluminium":   (0.060, 0.85, 0.035, (1.00, 1.00, 1.00), (1.00, 1.00, 1.00)),
     "copper":      (0.050, 0.50, 0.30, (1.35, 0.90, 0.70), (1.30, 0.95, 0.75)),
+    "ceramic":     (0.450, 0.03, 0.30, (1.00, 0.98, 0.95), (1.00, 1.00, 1.00)),
+    "satin_steel": (0.006, 0.60, 0.20, (0.95, 1.00, 1.05), (0.98, 1.00, 1.02)),
 }
 _MATERIAL_NAMES = tuple(MATERIALS)
 
@@ -75,6 +102,7 @@ class Specimen:
     material : uint8 index into ``materials`` per pixel.
     materials : names of the materials (keys of :data:`MATERIALS`).
     params : the geometry parameters (for ``scene.json``).
+    textureless : bool (H, W), True inside a textureless patch; None when there is none.
     """
 
     name: str
@@ -87,6 +115,7 @@ class Specimen:
     material: np.ndarray | None = None
     materials: tuple = _MATERIAL_NAMES
     params: dict = field(default_factory=dict)
+    textureless: np.ndarray | None = None
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -369,16 +398,72 @@ def _dome(rng, X, Y, p, s):
     return height, mask, maps, params
 
 
-_BUILDERS = {"screw": _screw, "letter": _letter, "chip": _chip, "dome": _dome}
+def _slanted(rng, X, Y, p, s):
+    """A tilted matte ceramic flat covering the whole field, fine albedo texture, no relief."""
+    sx, sy = 0.15, 0.03                                # slopes (dh/dx, dh/dy)
+    height = (sx * X + sy * Y).astype(np.float32)
+    height -= height.min()
+    mask = np.ones(X.shape, bool)
+    maps = _Maps(X.shape)
+    g1 = _field(rng, X.shape, 1.0 / p)                 # grinding grain, ~1 µm: broadband at 2 µm pixels
+    g2 = _field(rng, X.shape, 4.0 / p)
+    tex = 0.8 * g1 + 0.6 * g2
+    maps.paint(mask, "ceramic", albedo_tex=np.exp(0.45 * tex), spec_tex=np.exp(0.2 * g1))
+    params = dict(slope_x=sx, slope_y=sy, plane="h = slope_x x + slope_y y + c (x, y in µm from the image centre)")
+    return height, mask, maps, params
+
+
+def _sphere(rng, X, Y, p, s):
+    """A satin steel ball, seen as a spherical cap, on the black anodised stage."""
+    R, hc = 450.0 * s, 180.0 * s                       # sphere radius, cap height
+    a = float(np.sqrt(2.0 * R * hc - hc * hc))         # base radius of the cap
+    r2 = X * X + Y * Y
+    mask = r2 < a * a
+    cap = np.sqrt(np.maximum(R * R - r2, 0.0)) - (R - hc)
+    height = np.where(mask, np.maximum(cap, 0.0), 0.0).astype(np.float32)
+    maps = _Maps(X.shape)
+    g = _field(rng, X.shape, 3.0 / p)
+    maps.paint(~mask, "anodised", albedo_tex=np.exp(0.35 * g), rough_tex=np.exp(0.2 * g),
+               relief=_micro_relief(rng, X.shape, p, 3.0, 3.0, 0.05))
+    g1 = _field(rng, X.shape, 1.5 / p)
+    g2 = _field(rng, X.shape, 6.0 / p)
+    tex = 0.7 * g1 + 0.7 * g2
+    maps.paint(mask, "satin_steel", albedo_tex=np.exp(0.4 * tex), spec_tex=np.exp(0.25 * tex),
+               rough_tex=np.exp(0.2 * g2),
+               relief=_micro_relief(rng, X.shape, p, 1.5, 1.5, 0.03) + _micro_relief(rng, X.shape, p, 6.0, 6.0, 0.02))
+    params = dict(sphere_radius_um=R, cap_height_um=hc, base_radius_um=a,
+                  shape="h = sqrt(R^2 - r^2) - (R - hc) for r < base radius")
+    return height, mask, maps, params
+
+
+_BUILDERS = {"screw": _screw, "letter": _letter, "chip": _chip, "dome": _dome, "slanted": _slanted,
+             "sphere": _sphere}
+
+
+def _textureless_box(textureless, shape):
+    """The patch mask for ``textureless`` (None/False, True, or a fractional box (x0, y0, x1, y1))."""
+    if textureless is None or textureless is False:
+        return None
+    box = DEFAULT_TEXTURELESS_BOX if textureless is True else tuple(float(v) for v in textureless)
+    if len(box) != 4 or not all(0.0 <= v <= 1.0 for v in box) or not (box[0] < box[2] and box[1] < box[3]):
+        raise ValueError(f"textureless must be True or a box (x0, y0, x1, y1) of fractions in [0, 1] with "
+                         f"x0 < x1 and y0 < y1, got {textureless!r}")
+    H, W = shape
+    x = (np.arange(W) + 0.5) / W
+    y = (np.arange(H) + 0.5) / H
+    m = ((x >= box[0]) & (x < box[2]))[None, :] & ((y >= box[1]) & (y < box[3]))[:, None]
+    if not m.any():
+        raise ValueError(f"textureless box {box} covers no pixel")
+    return m
 
 
 def make_specimen(name: str = "screw", *, height: int = 384, width: int = 512, seed: int = 0,
-                  relief_um: float | None = None, pixel_um: float | None = None) -> Specimen:
+                  relief_um: float | None = None, pixel_um: float | None = None, textureless=None) -> Specimen:
     """Build specimen ``name`` on a ``height`` x ``width`` pixel grid.
 
     Parameters
     ----------
-    name : one of :data:`SPECIMENS`.
+    name : one of :data:`ALL_SPECIMENS` (:data:`SPECIMENS` or :data:`EXTRA_SPECIMENS`).
     height, width : image size in pixels.
     seed : seed of the random texture (the macro geometry is fixed; the chip's circuit pattern
         counts as texture).
@@ -387,9 +472,12 @@ def make_specimen(name: str = "screw", *, height: int = 384, width: int = 512, s
         (screw 360 µm, letter ~170 µm, chip 180 µm, dome 200 µm, at the reference field).
     pixel_um : pixel size in µm; default :func:`default_pixel_um` (1024 µm field width).
         The specimen geometry scales with the field of view (relative to 1024 x 768 µm).
+    textureless : None (default), True (the box :data:`DEFAULT_TEXTURELESS_BOX`) or a box
+        (x0, y0, x1, y1) in fractions of the image: inside it, every material map takes its
+        material's base value and the micro-relief is removed (see the module docstring).
     """
     if name not in _BUILDERS:
-        raise ValueError(f"unknown specimen {name!r}; choose one of {', '.join(SPECIMENS)}")
+        raise ValueError(f"unknown specimen {name!r}; choose one of {', '.join(ALL_SPECIMENS)}")
     height, width = int(height), int(width)
     if height < 16 or width < 16:
         raise ValueError(f"image too small: {height} x {width} (at least 16 x 16)")
@@ -397,7 +485,7 @@ def make_specimen(name: str = "screw", *, height: int = 384, width: int = 512, s
     if not p > 0:
         raise ValueError(f"pixel_um must be > 0, got {p}")
     s = min(width * p / REFERENCE_FIELD_UM[0], height * p / REFERENCE_FIELD_UM[1])
-    ss = np.random.SeedSequence([int(seed), 0x5BEC, SPECIMENS.index(name)])
+    ss = np.random.SeedSequence([int(seed), 0x5BEC, ALL_SPECIMENS.index(name)])
     rng = np.random.default_rng(ss)
     X, Y = _grid(height, width, p)
     h, mask, maps, params = _BUILDERS[name](rng, X, Y, p, s)
@@ -407,8 +495,17 @@ def make_specimen(name: str = "screw", *, height: int = 384, width: int = 512, s
             raise ValueError(f"relief_um must be > 0, got {relief_um}")
         lo, hi = float(h.min()), float(h.max())
         h = (lo + (h - lo) * (relief_um / max(hi - lo, 1e-9))).astype(np.float32)
+    patch = _textureless_box(textureless, (height, width))
+    if patch is not None:
+        # base (untextured) value of each pixel's material; no micro-relief: the patch is smooth
+        base = np.array([MATERIALS[n][:3] for n in _MATERIAL_NAMES], dtype=np.float32)[maps.material]
+        for k, arr in enumerate((maps.albedo, maps.specular, maps.roughness)):
+            arr[patch] = base[..., k][patch]
+        maps.relief[patch] = 0.0
+        params = dict(params, textureless_box=DEFAULT_TEXTURELESS_BOX if textureless is True else
+                      tuple(float(v) for v in textureless), textureless_fraction=float(patch.mean()))
     h = h + maps.relief
     params = dict(params, field_um=(width * p, height * p), scale=s, relief_um=relief_um)
     return Specimen(name=name, height_um=h.astype(np.float32), albedo=maps.albedo, specular=maps.specular,
                     roughness=maps.roughness, mask=np.asarray(mask, bool), pixel_um=p,
-                    material=maps.material, params=params)
+                    material=maps.material, params=params, textureless=patch)

@@ -25,8 +25,8 @@ When the base range is at most ``D_t`` the operator is the single global scaling
 
 :class:`StreamingLocal` is the same operator for slices that arrive one at a time.
 
-For shape from focus, :func:`sff_stack` measures on a *log* encoding of the same output,
-``V = clip(1 + l'/D, 0, 1)`` (:func:`log_encode`, ``D = 4`` decades), instead of the display gamma:
+For shape from focus, :func:`sff_stack` measures on a *log* encoding of the same output, not
+clipped at white, ``V = max(1 + l'/D, 0)`` (``D = 4`` decades), instead of the display gamma:
 see its Notes for why and for the measured effect.
 """
 from __future__ import annotations
@@ -184,8 +184,12 @@ def _compression(p_lo: float, p_hi: float, target_range: float) -> float:
     return 1.0 if span <= target_range else float(target_range) / span
 
 
-def log_output(log_lum, base_z, p_hi: float, compression: float, detail_gain: float = 1.0) -> np.ndarray:
-    """Steps 4 and 6: ``l' = min(c (b~ - p_hi) + g (l - b~), 0)``, float32 (log10 of the output ``Y``)."""
+def log_output(log_lum, base_z, p_hi: float, compression: float, detail_gain: float = 1.0, *,
+               clip: bool = True) -> np.ndarray:
+    """Steps 4 and 6: ``l' = min(c (b~ - p_hi) + g (l - b~), 0)``, float32 (log10 of the output ``Y``).
+
+    ``clip=False`` keeps the values above white (``l' > 0``): the focus images of
+    :func:`local_outputs` keep the texture of whatever lies above the base's white point."""
     l = np.asarray(log_lum, dtype=np.float32)
     b = np.asarray(base_z, dtype=np.float32)
     c = np.float32(compression)
@@ -196,7 +200,8 @@ def log_output(log_lum, base_z, p_hi: float, compression: float, detail_gain: fl
     t *= c
     x += t
     del t
-    np.minimum(x, 0, out=x)  # Y <= 1; also keeps 10^x from overflowing
+    if clip:
+        np.minimum(x, 0, out=x)  # Y <= 1; also keeps 10^x from overflowing
     return x
 
 
@@ -368,12 +373,13 @@ def log_encode(y, decades: float = SFF_DECADES) -> np.ndarray:
 
 
 def sff_stack(radiance, *, mask=None, decades: float = SFF_DECADES, **params) -> np.ndarray:
-    """The grey images SFF measures focus on for HDR input: FS-LTMO, then :func:`log_encode`.
+    """The grey images SFF measures focus on for HDR input: FS-LTMO's log output, unclipped.
 
-    ``V_k = clip(1 + l'_k / D, 0, 1)`` with ``l'_k = c (b~_k - p_hi) + g d_k`` the FS-LTMO output
+    ``V_k = max(1 + l'_k / D, 0)`` with ``l'_k = c (b~_k - p_hi) + g d_k`` the FS-LTMO output
     log-luminance (spec ``hdr.md`` section 2.6, steps 1-6) and ``D = decades``.  The tone mapping
     is the one of :func:`local_tonemap` -- same base, z-coherence and compression -- but step 7's
-    display gamma ``Y^(1/2.2)`` is replaced by a log encoding.
+    clip at white and display gamma ``Y^(1/2.2)`` are replaced by a log encoding that keeps what
+    lies above white.  The same as the ``focus`` output of :func:`local_outputs`.
 
     Parameters
     ----------
@@ -382,38 +388,35 @@ def sff_stack(radiance, *, mask=None, decades: float = SFF_DECADES, **params) ->
     mask : ndarray of bool, optional
         Specimen mask for the FS-LTMO statistics.
     decades : float
-        Range of the log encoding (4).
+        ``D``: one decade of ``Y`` is ``1 / D`` of the encoding (4).
     **params
         Parameters of :func:`local_tonemap`.
 
     Returns
     -------
-    V : ndarray, float32, (P, H, W), in [0, 1].
+    V : ndarray, float32, (P, H, W), ``>= 0``; above 1 where the output exceeds white.
 
     Notes
     -----
-    Why log and not gamma: a focus measure responds to local contrast in the units of the image
-    it is given.  On ``V = Y^(1/2.2)`` the same relative texture (say 20 % albedo variation) gives
-    a ~100 times weaker response on a dark flank (``Y ~ 10^-3``) than on a bright crest, so in
-    every window that holds both, the crest's curve decides the argmax; on ``log10 Y`` the
-    response is the same everywhere.  The detail layer ``d`` of FS-LTMO is already logarithmic,
-    so here it is measured as it is.  Measured on the simulated specimens (SML, W = 9 box,
-    512 x 384, seed 0, the former depth defaults and lamp; whole-frame depth RMSE in slices,
-    gamma -> log): ``screw`` 0.615 -> 0.404, ``letter`` 0.692 -> 0.500, ``dome`` 0.346 -> 0.293,
-    ``chip`` 3.096 -> 3.191 (the chip's error is its unresolved mould background either way).
-    Highlights above the base's white point are clipped at ``V = 1`` as in the display output
-    (removing the clip changed the RMSE by < 0.002 on three of the four specimens).
-    """
-    from .basic import luminance
+    Why log and not the display gamma: a focus measure responds to local contrast in the units of
+    the image it is given.  On ``V = Y^(1/2.2)`` the same relative texture (say 20 % albedo
+    variation) gives a ~100 times weaker response on a dark flank (``Y ~ 10^-3``) than on a bright
+    crest, so in every window that holds both, the crest's curve decides the argmax; on
+    ``log10 Y`` the response is the same everywhere.
 
+    Why not clipped at white: the clip turns whatever lies above the base's white point (the
+    bright card around ``independent_sim``'s letter, a broad highlight) into a flat plateau with
+    no texture, whose defocused neighbours then win the argmax.  On ``independent_sim`` (SML, the
+    pipeline's defaults, unaligned; depth RMSE in z-steps) clipped -> unclipped: letter 0.841 ->
+    0.214, chip 0.763 -> 0.447, dome 0.683 -> 0.406, screw 0.215 -> 0.219; on the simulator
+    (``tests/test_hdr_sff.py``'s chip, whole frame) SML 1.179 -> 1.181, TENG 2.360 -> 2.364.
+    Dropping the base compression as well (``l - p_hi``) helped one independent scene (dome 0.409
+    -> 0.392) and cost the simulator's chip (SML 1.18 -> 1.23, TENG 2.36 -> 3.04): it is kept.
+    """
     rad = np.asarray(radiance, dtype=np.float32)
-    if not (rad.ndim == 3 or (rad.ndim == 4 and rad.shape[-1] == 3)):
-        raise ValueError(f"radiance must be a (P, H, W) or (P, H, W, 3) stack, got shape {rad.shape}")
     if not np.isfinite(rad).all():
         raise ValueError("radiance contains NaN or infinite values")
-    lum = luminance(np.maximum(rad, 0), colour=rad.ndim == 4)
-    y = local_tonemap(lum, mask=mask, **params)
-    return log_encode(y, decades)
+    return local_outputs(rad, mask=mask, decades=decades, **params)[1]
 
 
 def local_outputs(radiance, *, decades: float = SFF_DECADES, to_ref=None, to_native=None, display_gamma: float = 2.2,
@@ -456,8 +459,8 @@ def local_outputs(radiance, *, decades: float = SFF_DECADES, to_ref=None, to_nat
     dec = fs_ltmo_decompose(lum, to_ref=to_ref, to_native=to_native, **params)
     l, bz, st = dec.log_lum, dec.base_z, dec.stats
     del dec  # the per-slice base b is not needed any more
-    # Per slice, from l' = log10 Y (<= 0): focus = clip(1 + l'/D, 0, 1) is log_encode(Y) without the
-    # exp / log10 round trip, display = Y^(1/gamma) = 10^(l'/gamma) (grey) -- one exp per pixel.
+    # Per slice, from l' = c (b~ - p_hi) + g (l - b~): focus = max(1 + l'/D, 0) (:func:`sff_stack`,
+    # not clipped at white), display = Y^(1/gamma) = 10^(min(l', 0)/gamma) (grey) -- one exp per pixel.
     # Both are written over the layers they come from (each slice's l and b~ are read once, first):
     # focus into l, the grey display into b~ -- two stacks less at the operator's peak memory.
     focus = l
@@ -465,10 +468,13 @@ def local_outputs(radiance, *, decades: float = SFF_DECADES, to_ref=None, to_nat
     ln10 = math.log(10.0)
 
     def one(k):
-        x = log_output(l[k], bz[k], st.p_hi, st.compression, detail_gain)
+        # focus: l' unclipped at white (log_encode's floor only), written over l[k] once the display's
+        # clipped l' has been taken from it
+        x = log_output(l[k], bz[k], st.p_hi, st.compression, detail_gain, clip=False)
         f = np.multiply(x, np.float32(1.0 / float(decades)), out=focus[k])
         f += np.float32(1.0)
-        np.maximum(f, 0.0, out=f)  # and <= 1 since l' <= 0
+        np.maximum(f, 0.0, out=f)  # > 1 above the base's white point
+        np.minimum(x, 0, out=x)  # the display: Y <= 1
         if colour:
             x *= np.float32(ln10)
             y = np.exp(x, out=x)
@@ -527,8 +533,8 @@ class StreamingLocal:
     stats : LocalStats, optional
         Fixed statistics (``first_look`` may then be empty).
     focus : bool
-        Also return each slice's focus image, :func:`log_encode` of the same tone-mapped
-        luminance (what :func:`sff_stack` gives offline): the outputs are then
+        Also return each slice's focus image, the log encoding of the same tone mapping
+        unclipped at white (what :func:`sff_stack` gives offline): the outputs are then
         ``(index, V, focus)``.
     display_gamma, saturation : float
         Display encoding ``V = Y^(1/display_gamma)`` and colour exponent, as
@@ -627,14 +633,15 @@ class StreamingLocal:
             self._stats = LocalStats(self._stats.eps, p_lo, p_hi,
                                      _compression(p_lo, p_hi, self.target_range), self._stats.radius)
         rad, l = self._pending.pop(k)
-        x = log_output(l, bz, self._stats.p_hi, self._stats.compression, self.detail_gain)  # log10 Y
+        x = log_output(l, bz, self._stats.p_hi, self._stats.compression, self.detail_gain, clip=False)
         for j in [j for j in self._bases if j < k + 1 - self.taps]:
             del self._bases[j]  # no later slice needs it
         f = None
-        if self.focus:  # log_encode(Y) = clip(1 + log10(Y) / D, 0, 1), from log10 Y directly
+        if self.focus:  # as sff_stack: max(1 + l' / D, 0), not clipped at white
             f = x * np.float32(1.0 / SFF_DECADES)
             f += np.float32(1.0)
             np.maximum(f, 0.0, out=f)
+        np.minimum(x, 0, out=x)  # log10 Y of the display, Y <= 1
         if rad.ndim == 3:
             x *= np.float32(math.log(10.0))
             y = restore_colour(rad, luminance(rad, colour=True), np.exp(x, out=x), self.saturation)
