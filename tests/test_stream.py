@@ -176,6 +176,37 @@ def acquisition(tmp_path_factory):
     return _simulated(tmp_path_factory, "screw", 192, 256, 1)
 
 
+def test_stream_leaves_a_still_stack_on_its_grid(acquisition):
+    """The stream's chain test (hdrsff._motion.ChainTest): a still stack is measured as it is, exactly as with
+    the alignment off, and summary.json says why."""
+    acq, folder = acquisition
+    man = folder / "manifest.csv"
+    on = reconstruct_stream(stack_slices(hio.load_stack(man)), source=man)
+    off = reconstruct_stream(stack_slices(hio.load_stack(man)), source=man, align=False)
+    assert not on.params["align"] and on.alignment is None
+    assert on.params["align_reason"].startswith("still"), on.params["align_reason"]
+    np.testing.assert_array_equal(on.depth, off.depth)
+
+
+def test_stream_aligns_a_drifting_stack(tmp_path):
+    from hdrsff.simulate.acquire import simulate, write_acquisition
+
+    acq = simulate("screw", height=192, width=256, seed=1, drift_px=6)
+    write_acquisition(acq, tmp_path / "acq")
+    man = tmp_path / "acq" / "manifest.csv"
+    rec = reconstruct_stream(stack_slices(hio.load_stack(man)), source=man)
+    assert rec.params["align"] and rec.params["align_reason"].startswith("moving"), rec.params["align_reason"]
+    raw = reconstruct_stream(stack_slices(hio.load_stack(man)), source=man, align=False)
+    h = np.asarray(acq.specimen.height_um, np.float64)
+    dz = float(np.mean(np.diff(acq.z_um)))
+    cov = rec.alignment.coverage
+
+    def rmse(d):
+        return float(np.sqrt(np.mean(((d - h) / dz)[cov] ** 2)))
+
+    assert rmse(rec.depth) < 0.7 * rmse(raw.depth), (rmse(rec.depth), rmse(raw.depth))  # measured 0.715 vs 1.124
+
+
 def test_stream_is_as_accurate_as_the_batch_pipeline(acquisition):
     acq, folder = acquisition
     man = folder / "manifest.csv"

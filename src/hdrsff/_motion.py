@@ -130,6 +130,12 @@ def pair_band(ra, rb, m, weight, tile):
     return out
 
 
+def _too_small(shape, tile: int = _TILE) -> bool:
+    """Whether a working grid holds too few tiles for the cluster-robust covariance of the five fitted
+    parameters (similarity + gain) however textured it is: there, only the motion's size can decide."""
+    return (shape[0] // tile) * (shape[1] // tile) <= 6
+
+
 def corners_jacobian(shape) -> np.ndarray:
     """(4 corners, 2, 4): displacement of each corner of an ``(h, w)`` grid per similarity parameter."""
     h, w = shape
@@ -192,7 +198,7 @@ def motion_test(state: dict, working_scale: float, still_px: float, *, z_moving:
         D[b] = D[used] + d
     best = {"moving": False, "slice": None, "motion_px": 0.0, "sigma_px": 0.0, "z": 0.0}
     worst_motion = (0.0, None)
-    if results and all(fine["cov"] is None for fine, _ in results.values()):
+    if results and _too_small((sh, sw), tile) and all(fine["cov"] is None for fine, _ in results.values()):
         # too few tiles in every pair to tell drift from defocus (a small image): the size alone decides
         motion, k = max(((float(np.sqrt(((jc @ _params_of(comp[k], c)) ** 2).sum(axis=1)).max()) / working_scale, k)
                          for k in results), key=lambda t: t[0])
@@ -262,8 +268,8 @@ class ChainTest:
         m3 = np.vstack([np.asarray(m, np.float64), [0, 0, 1]])
         self.composed = m3 if self.composed is None else m3 @ self.composed
         fine, coarse = pair_statistics(sa, sb, m, None, tile=self.tile, bands=_BANDS)
-        if fine["cov"] is None:  # too few tiles to assess the pair: as motion_test, the size alone decides
-            self.untestable = True
+        if fine["cov"] is None:  # a pair that cannot be assessed says nothing; in a small image, the size decides
+            self.untestable = self.untestable or _too_small(sa.rep.shape, self.tile)
         else:
             d = fine["theta"] - coarse["theta"] if coarse["cov"] is not None else np.zeros(4)
             self.S = self.S + fine["cov"] + np.outer(d, d)

@@ -190,6 +190,11 @@ def response_error(rec, camera) -> float | None:
 
     codes = np.arange(RESPONSE_CODES[0], RESPONSE_CODES[1] + 1)
     codes = codes[codes > getattr(camera, "floor_code", -1)]
+    # only the values the bracket holds: elsewhere the data say nothing of the curve (a plane of one albedo)
+    seen = np.bincount(np.concatenate([np.asarray(f).ravel() for f in rec.hdr.thumbnail]), minlength=256)
+    codes = codes[seen[codes] >= 20]
+    if codes.size < 16:
+        return None
     return response_error_stops(resp.lut().astype(np.float64), camera, codes=codes)
 
 
@@ -315,7 +320,7 @@ def markdown(val: Validation) -> str:
         "(specimen/seed, or case/specimen for the widened acquisitions); `wlsr`: the WLSR stacks (plain SFF).",
         "`resampled`: whether the alignment resampled the HDR stack; `response`: RMS error in stops of the recovered",
         f"response against the simulator's true curve over the values {RESPONSE_CODES[0]}..{RESPONSE_CODES[1]}"
-        " (8-bit simulated brackets).",
+        " that the reference slice's bracket holds (8-bit simulated brackets).",
         "",
         "| set | scene | HDR RMSE | median | p95 | bias | terrace | plain RMSE | HDR < plain | resampled | response |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
@@ -338,9 +343,9 @@ def markdown(val: Validation) -> str:
         hs = [r.rmse for r in val.records if r.set == s and r.mode == ("plain" if s == "wlsr" else "hdr")]
         if hs:
             lines.append(f"- {s}: mean RMSE {np.mean(hs):.3f} z-steps over {len(hs)} scenes")
-    reasons = sorted({r.align_reason for r in val.records if r.align_reason})
-    if reasons:
-        lines += ["", "Alignment decisions:", ""] + [f"- {x}" for x in reasons[:20]]
+    moved = [r for r in val.records if r.resampled]
+    lines += ["", "Stacks the alignment resampled (every other stack was left on its grid):", ""]
+    lines += [f"- {r.set} {r.scene} ({r.mode}): {r.align_reason}" for r in moved] or ["- none"]
     return "\n".join(lines) + "\n"
 
 
