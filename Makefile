@@ -32,7 +32,7 @@ bench: bytecode
 	$(PY) benchmarks/bench_follow.py
 	$(PY) benchmarks/bench_floor.py
 
-# the validation table on every data set with truth (docs/validation.md; about 10 minutes on 2 cores)
+# the validation table on every data set with truth (docs/validation.md; 6-11 minutes on 2 cores)
 validate: bytecode
 	$(PY) -m hdrsff experiment validate --out validation-out --docs docs/validation.md --quiet
 	@cat docs/validation.md
