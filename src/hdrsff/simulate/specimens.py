@@ -378,22 +378,30 @@ def _chip(rng, X, Y, p, s):
     return height, mask, maps, params
 
 
+def _round_on_stage(rng, shape, p, mask, material, *, coarse_um, rough):
+    """The materials of a round metal part on the black anodised stage: the stage outside ``mask``, and
+    ``material`` with a fine (1.5 um) and a coarse (``coarse_um``) texture and micro-relief inside it."""
+    maps = _Maps(shape)
+    g = _field(rng, shape, 3.0 / p)
+    maps.paint(~mask, "anodised", albedo_tex=np.exp(0.35 * g), rough_tex=np.exp(0.2 * g),
+               relief=_micro_relief(rng, shape, p, 3.0, 3.0, 0.05))
+    g1 = _field(rng, shape, 1.5 / p)
+    g2 = _field(rng, shape, coarse_um / p)
+    tex = 0.7 * g1 + 0.7 * g2
+    maps.paint(mask, material, albedo_tex=np.exp(0.4 * tex), spec_tex=np.exp(0.25 * tex),
+               rough_tex=np.exp(rough * g2),
+               relief=_micro_relief(rng, shape, p, 1.5, 1.5, 0.03)
+               + _micro_relief(rng, shape, p, coarse_um, coarse_um, 0.02))
+    return maps
+
+
 def _dome(rng, X, Y, p, s):
     a, hc = 340.0 * s, 200.0 * s                     # base radius, height: a half-ellipsoid
     rho2 = (X * X + Y * Y) / (a * a)
     cap = hc * np.sqrt(np.maximum(1.0 - rho2, 0.0))
     mask = rho2 < 1.0
     height = np.where(mask, cap, 0.0).astype(np.float32)
-    maps = _Maps(X.shape)
-    g = _field(rng, X.shape, 3.0 / p)
-    maps.paint(~mask, "anodised", albedo_tex=np.exp(0.35 * g), rough_tex=np.exp(0.2 * g),
-               relief=_micro_relief(rng, X.shape, p, 3.0, 3.0, 0.05))
-    g1 = _field(rng, X.shape, 1.5 / p)
-    g2 = _field(rng, X.shape, 5.0 / p)
-    tex = 0.7 * g1 + 0.7 * g2
-    maps.paint(mask, "lapped_steel", albedo_tex=np.exp(0.4 * tex), spec_tex=np.exp(0.25 * tex),
-               rough_tex=np.exp(0.25 * g2),
-               relief=_micro_relief(rng, X.shape, p, 1.5, 1.5, 0.03) + _micro_relief(rng, X.shape, p, 5.0, 5.0, 0.02))
+    maps = _round_on_stage(rng, X.shape, p, mask, "lapped_steel", coarse_um=5.0, rough=0.25)
     params = dict(base_radius_um=a, height_um=hc, shape="half-ellipsoid h = hc sqrt(1 - r^2/a^2)")
     return height, mask, maps, params
 
@@ -421,16 +429,7 @@ def _sphere(rng, X, Y, p, s):
     mask = r2 < a * a
     cap = np.sqrt(np.maximum(R * R - r2, 0.0)) - (R - hc)
     height = np.where(mask, np.maximum(cap, 0.0), 0.0).astype(np.float32)
-    maps = _Maps(X.shape)
-    g = _field(rng, X.shape, 3.0 / p)
-    maps.paint(~mask, "anodised", albedo_tex=np.exp(0.35 * g), rough_tex=np.exp(0.2 * g),
-               relief=_micro_relief(rng, X.shape, p, 3.0, 3.0, 0.05))
-    g1 = _field(rng, X.shape, 1.5 / p)
-    g2 = _field(rng, X.shape, 6.0 / p)
-    tex = 0.7 * g1 + 0.7 * g2
-    maps.paint(mask, "satin_steel", albedo_tex=np.exp(0.4 * tex), spec_tex=np.exp(0.25 * tex),
-               rough_tex=np.exp(0.2 * g2),
-               relief=_micro_relief(rng, X.shape, p, 1.5, 1.5, 0.03) + _micro_relief(rng, X.shape, p, 6.0, 6.0, 0.02))
+    maps = _round_on_stage(rng, X.shape, p, mask, "satin_steel", coarse_um=6.0, rough=0.2)
     params = dict(sphere_radius_um=R, cap_height_um=hc, base_radius_um=a,
                   shape="h = sqrt(R^2 - r^2) - (R - hc) for r < base radius")
     return height, mask, maps, params
