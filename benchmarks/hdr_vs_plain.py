@@ -45,6 +45,7 @@ sys.path.insert(0, str(ROOT / "src"))
 
 from hdrsff.focus import focus_volume  # noqa: E402
 from hdrsff.focus.depth import edge_aware_volume, estimate_depth, operator_degree, repick_drift_for  # noqa: E402
+from hdrsff.fusion import sharpest_slice_image  # noqa: E402
 from hdrsff.merge import merge_bracket  # noqa: E402
 from hdrsff.pipeline import DEFAULT_FOCUS, DEFAULT_WINDOW, _calibration_slices  # noqa: E402
 from hdrsff.response import calibrate  # noqa: E402
@@ -100,7 +101,7 @@ def depth_map(images, z, op=DEFAULT_FOCUS, window=DEFAULT_WINDOW, aggregation="e
         vol = edge_aware_volume(images, op, window)
     else:
         vol = focus_volume(images, op, window)
-    return estimate_depth(vol, z, window=window, guide=images[len(images) // 2], images=images,
+    return estimate_depth(vol, z, window=window, guide=sharpest_slice_image(images, vol), images=images,
                           degree=operator_degree(op), repick_drift=repick_drift_for(op, hdr))
 
 

@@ -257,20 +257,17 @@ def tonemapped_grey(stack, hdr, name: str) -> np.ndarray:
     return grey
 
 
-def depth_map(grey: np.ndarray, z_um, operator: str, *, window: int = 9, reference_index: int | None = None,
-              hdr: bool = True):
+def depth_map(grey: np.ndarray, z_um, operator: str, *, window: int = 9, hdr: bool = True):
     """Depth (µm) of a grey stack with ``operator``: the pipeline's focus volume
     (:func:`hdrsff.pipeline.focus_volume_of`) then :func:`estimate_depth`, with the defaults, the
-    guide image (the reference slice), the focus images (for the halo gate) and the operator's
+    fill's guide (each pixel at its sharpest slice), the focus images (for the halo gate) and the operator's
     homogeneity degree (for the peak floor, :func:`hdrsff.focus.depth.operator_degree`), as
     :func:`hdrsff.pipeline.reconstruct` passes them, with the halo re-pick where ``reconstruct`` makes
     it (:func:`hdrsff.focus.depth.repick_drift_for`: HDR focus images and an operator that responds to
     a smooth ramp; ``hdr=False`` for a single-exposure stack)."""
     from .focus.depth import operator_degree, repick_drift_for
-    from .pipeline import focus_volume_of
-
-    ref = grey.shape[0] // 2 if reference_index is None else int(reference_index)
     from .fusion import sharpest_slice_image
+    from .pipeline import focus_volume_of
 
     vol = focus_volume_of(grey, operator, window)
     guide = sharpest_slice_image(grey, vol)
@@ -342,8 +339,7 @@ def table1_records(specimens=EXPERIMENT_SPECIMENS, seeds=3, operators=TABLE1_OPE
             for op in ops:
                 ticks.show(f"{spec} seed {seed}: {mode} {op}")
                 t0 = time.perf_counter()
-                d = depth_map(grey[mode], trial.z_um, op, window=settings.window,
-                              reference_index=stack.reference_index, hdr=mode == "hdr")
+                d = depth_map(grey[mode], trial.z_um, op, window=settings.window, hdr=mode == "hdr")
                 rows.append({"specimen": spec, "seed": seed, "mode": mode, "operator": op,
                              **score(d, trial), "seconds": time.perf_counter() - t0})
                 if on_depth is not None:
@@ -384,8 +380,7 @@ def table2_records(specimens=EXPERIMENT_SPECIMENS, seeds=3, tonemappers=None, se
         fs = load_focus_stack(trial.hdr_stack, tonemap=DEFAULT_TONEMAP)
         t_default = time.perf_counter() - t0
         plain = load_focus_stack(trial.plain_stack).grey
-        d = depth_map(plain, trial.z_um, op, window=settings.window,
-                      reference_index=trial.plain_stack.reference_index, hdr=False)
+        d = depth_map(plain, trial.z_um, op, window=settings.window, hdr=False)
         rows.append({"specimen": spec, "seed": seed, "mode": "normal", "tonemap": "", "operator": op,
                      **score(d, trial), "seconds": 0.0})
         ticks.advance()
@@ -393,8 +388,7 @@ def table2_records(specimens=EXPERIMENT_SPECIMENS, seeds=3, tonemappers=None, se
             ticks.show(f"{spec} seed {seed}: {tm}")
             t0 = time.perf_counter()
             grey = fs.grey if tm == DEFAULT_TONEMAP else tonemapped_grey(trial.hdr_stack, fs.hdr, tm)
-            d = depth_map(grey, trial.z_um, op, window=settings.window,
-                          reference_index=trial.hdr_stack.reference_index)
+            d = depth_map(grey, trial.z_um, op, window=settings.window)
             secs = time.perf_counter() - t0 + (t_default if tm == DEFAULT_TONEMAP else 0.0)
             rows.append({"specimen": spec, "seed": seed, "mode": "hdr", "tonemap": tm, "operator": op,
                          **score(d, trial), "seconds": secs})
