@@ -223,14 +223,8 @@ def wlsr_records(data_dir, options: dict | None = None, progress=None):
         rec, secs = _reconstruct(d, options or {}, z_step=1.0, pattern="image_*.jpg")
         h, w = ref.shape
         full = np.full(rec.depth.shape, np.nan)
-        full[20:20 + h, 20:20 + w] = ref
-        z0 = float(rec.stack.z[0])
-        est = rec.depth.astype(np.float64) - z0
-        fig = error_figures(est - full, full)
-        p = rec.params
-        out.append(Record("wlsr", name, "plain", **fig, resampled=bool(p.get("align")),
-                          align_reason=str(p.get("align_reason") or ("aligned" if p.get("align") else "")),
-                          seconds=float(secs)))
+        full[20:20 + h, 20:20 + w] = ref  # NaN outside: not scored
+        out.append(_record("wlsr", name, "plain", rec, secs, full, None))
     return out
 
 
