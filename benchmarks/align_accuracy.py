@@ -1,4 +1,4 @@
-"""Issue 5 figures: alignment accuracy and its effect on depth, on the simulator.
+"""Alignment accuracy and its effect on depth, on the simulator.
 
 For each specimen and seed: a 512 x 384, 14-slice HDR stack with stage drift up to 10 px and
 0.25 % magnification per slice, and the same stack without drift (both ``supersample=2``, see

@@ -2,8 +2,8 @@
 
 Run: ``.venv/bin/python benchmarks/bench_floor.py [--repeat 3] [--specimens]``.
 
-Issue 7 asks for ``hdrsff reconstruct`` in <= 0.5x the OpenCV-only peer's wall time with a lower
-depth RMSE.  This script times, as whole processes alternated with that peer on the same 70-frame
+How fast can the reconstruction get?  The target is ``hdrsff reconstruct`` in <= 0.5x the OpenCV-only peer's
+wall time with a lower depth RMSE.  This script times, as whole processes alternated with that peer on the same 70-frame
 stack (``bench_hdr.py``'s: the screw, 1024 x 768, 14 slices x 5 exposures, PNG), a *minimal*
 pipeline: the peer's own steps done as cheaply as this project can -- frames decoded as stored
 (grey) on two threads, the response calibrated on the first bracket while the others decode

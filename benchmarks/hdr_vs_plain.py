@@ -1,6 +1,6 @@
 """HDR-SFF against plain SFF and a naive OpenCV HDR pipeline on the simulated specimens.
 
-Issue 3, "Must show" (a)-(c).  For every specimen (screw, letter, chip, dome) and seed the
+For every specimen (screw, letter, chip, dome) and seed the
 simulator (:mod:`hdrsff.simulate`, defaults: 512 x 384, 14 slices) records the same scene twice:
 with the default 5-exposure bracket at every slice and with one auto-exposed frame per slice
 (``mode="auto"``).  Three focus stacks are built and measured by the *same* SFF back end

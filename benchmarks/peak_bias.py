@@ -21,6 +21,7 @@ import cv2
 import numpy as np
 
 import hdrsff.focus.peak as PK
+import hdrsff.focus.depth as D
 import hdrsff.pipeline as P
 from hdrsff.focus import focus_volume
 from hdrsff.focus.depth import estimate_depth
@@ -72,17 +73,17 @@ def _both(fn):
 def _sim_volume(scene, **kw):
     """The focus volume, z and DepthResult that reconstruct fits (align=False), and the truth index."""
     cap = {}
-    orig = P.estimate_depth
+    orig = D.estimate_depth  # the depth stage looks it up there when it runs
 
     def grab(volume, z, **k):
         cap["v"], cap["z"], cap["k"] = np.asarray(volume, np.float32), np.asarray(z), k
         return orig(volume, z, **k)
 
-    P.estimate_depth = grab
+    D.estimate_depth = grab
     try:
         P.reconstruct(SIM / scene / "hdr.csv", align=False, **kw)
     finally:
-        P.estimate_depth = orig
+        D.estimate_depth = orig
     z = cap["z"]
     truth = (np.load(SIM / scene / "truth.npy") - z[0]) / (z[1] - z[0])
     return cap["v"], z, cap["k"], truth.astype(np.float32), np.load(SIM / scene / "mask.npy")

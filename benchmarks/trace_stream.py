@@ -22,7 +22,9 @@ def main() -> None:
     events: list[tuple[float, str]] = []
 
     import hdrsff.align as al
+    import hdrsff.focus.aggregate as ag
     import hdrsff.focus.depth as dp
+    import hdrsff.focus.fill as fl
     import hdrsff.merge as mg
     import hdrsff.pipeline as pl
     import hdrsff.stream as st
@@ -42,9 +44,12 @@ def main() -> None:
 
         setattr(owner, name, timed)
 
+    # aggregate_slice and fill_unreliable live in hdrsff.focus.aggregate / .fill and are imported into
+    # hdrsff.focus.depth too: both names are wrapped, for the callers that look them up in either
     for owner, name in ((mg, "merge_bracket"), (al.PairRegistrar, "push"), (lo.StreamingLocal, "push"),
-                        (lo.StreamingLocal, "finish"), (dp, "aggregate_slice"), (st.StreamingDepth, "push"),
-                        (st.StreamingDepth, "result"), (dp, "fill_unreliable"), (pl, "write_outputs")):
+                        (lo.StreamingLocal, "finish"), (ag, "aggregate_slice"), (dp, "aggregate_slice"),
+                        (st.StreamingDepth, "push"), (st.StreamingDepth, "result"), (fl, "fill_unreliable"),
+                        (dp, "fill_unreliable"), (pl, "write_outputs")):
         wrap(owner, name)
     follow = st.follow
 

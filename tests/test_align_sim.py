@@ -135,6 +135,6 @@ def test_estimated_maps_serve_depth_as_well_as_the_true_ones(sim, runs, monkeypa
         a.coverage = coverage_mask(truth, (H, W))
         return a
 
-    monkeypatch.setattr(al, "estimate_alignment", true_maps)
+    monkeypatch.setattr("hdrsff.align.motion.estimate_alignment", true_maps)  # what align_if_moving calls
     with_truth = runs["rmse"](hdrsff.reconstruct(drift, align=True))
     assert runs["drift"] <= 1.03 * with_truth, f"estimated {runs['drift']:.4f} vs true maps {with_truth:.4f}"

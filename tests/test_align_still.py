@@ -1,5 +1,5 @@
 """Alignment only where there is motion: the still test of :func:`hdrsff.align.align_if_moving`
-(:func:`hdrsff._motion.motion_test`) tells defocus change from drift.
+(:func:`hdrsff.align.motion.motion_test`) tells defocus change from drift.
 
 * still stacks -- independent_sim's still scenes (a renderer that is not ours), the simulator's
   specimens at default parameters, a synthetic stack of one image blurred more and more -- are not
@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from hdrsff import align as al
-from hdrsff._motion import Z_MOVING
+from hdrsff.align import Z_MOVING
 
 IND = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "independent_sim"
 

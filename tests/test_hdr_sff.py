@@ -1,4 +1,4 @@
-"""HDR shape from focus on the simulated specimens: issue 3, "Must show" (a)-(e).
+"""HDR shape from focus on the simulated specimens: HDR against plain SFF and naive HDR pipelines, and its accuracy against the truth.
 
 (a) On every simulated specimen (512 x 384, 14 slices, seed 0), HDR-SFF from the default
     5-exposure brackets beats plain SFF from the auto-exposed frames in depth RMSE over the whole

@@ -203,20 +203,21 @@ def test_a_stack_too_large_for_memory_is_refused_first(cone, monkeypatch, tmp_pa
     before any work, in one line that points to --stream (whose memory does not grow with the
     slices); the estimate grows with slices x pixels x exposures, and a stack that fits runs."""
     from hdrsff import io as hio
+    from hdrsff import stages
 
     s, man = cone
     st = hio.load_stack(man)
     need = pipeline.batch_memory_bytes(st)
-    monkeypatch.setattr(pipeline, "_available_memory", lambda: need - 1)
+    monkeypatch.setattr(stages, "_available_memory", lambda: need - 1)
     read = []
     monkeypatch.setattr(hio.Stack, "read", lambda *a, **k: read.append(1))
     with pytest.raises(hdrsff.errors.HdrsffError, match="--stream") as e:
         hdrsff.reconstruct(man)
     assert str(man) in str(e.value) and "\n" not in str(e.value) and not read
     monkeypatch.undo()
-    monkeypatch.setattr(pipeline, "_available_memory", lambda: need)
+    monkeypatch.setattr(stages, "_available_memory", lambda: need)
     assert hdrsff.reconstruct(man).depth.shape == (st.height, st.width)
-    monkeypatch.setattr(pipeline, "_available_memory", lambda: None)  # a system that cannot say: no check
+    monkeypatch.setattr(stages, "_available_memory", lambda: None)  # a system that cannot say: no check
     assert hdrsff.reconstruct(man).depth.shape == (st.height, st.width)
     big = hio.Stack(st.source, st.slices * 2, st.height * 2, st.width, st.channels, st.dtype)
     assert pipeline.batch_memory_bytes(big) - 2.7e8 == pytest.approx(4 * (need - 2.7e8), rel=1e-6)

@@ -306,7 +306,7 @@ def test_mask_iou_hand_values():
 
 
 # ---------------------------------------------------------------------------------------------
-# the simulator's screw (issue 5: IoU >= 0.95 against the true specimen mask)
+# the simulator's screw: IoU >= 0.95 against the true specimen mask
 # ---------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("seed", [0, 1])
 def test_screw_iou_against_the_simulator_truth(seed):
@@ -314,7 +314,7 @@ def test_screw_iou_against_the_simulator_truth(seed):
         from hdrsff.simulate import simulate
     except Exception as e:  # pragma: no cover - the simulator is another module
         pytest.skip(f"hdrsff.simulate is not importable: {e}")
-    # plain SFF: one auto-exposed frame per slice, focus volume SML 9 x 9 (issue 5)
+    # plain SFF: one auto-exposed frame per slice, focus volume SML 9 x 9
     acq = simulate("screw", height=192, width=256, n_slices=10, mode="auto", seed=seed)
     grey = np.stack([f[0] for f in acq.frames]).astype(np.float32) / 255.0
     vol = focus_volume(grey, "SML", 9)

@@ -1,4 +1,4 @@
-"""Streaming reconstruction (issue 7): running depth state, the stream pipeline, --follow."""
+"""Streaming reconstruction: running depth state, the stream pipeline, --follow."""
 from __future__ import annotations
 
 import shutil
@@ -177,7 +177,7 @@ def acquisition(tmp_path_factory):
 
 
 def test_stream_leaves_a_still_stack_on_its_grid(acquisition):
-    """The stream's chain test (hdrsff._motion.ChainTest): a still stack is measured as it is, exactly as with
+    """The stream's chain test (hdrsff.align.motion.ChainTest): a still stack is measured as it is, exactly as with
     the alignment off, and summary.json says why."""
     acq, folder = acquisition
     man = folder / "manifest.csv"
@@ -375,49 +375,6 @@ def test_stream_rejects_bad_options_in_one_line(acquisition):
             reconstruct_stream(stack_slices(st), **kw)
 
 
-def test_pool_stage_passes_each_result_on_without_waiting_for_more_input():
-    """A pool stage (the merge, the focus maps) gives out result k as soon as it is done: the input
-    that follows it is produced only once result k has been received (a camera that waits for
-    nothing, here the test), which would deadlock a stage that waits for later inputs first."""
-    import threading
-
-    from hdrsff.stream import _stage_pool
-
-    got_first = threading.Event()
-
-    def source():
-        yield 0
-        assert got_first.wait(10), "the pool stage held result 0 back until more input came"
-        yield 1
-        yield 2
-
-    out = []
-    for v in _stage_pool(source(), lambda x: [x * 10], 2):
-        out.append(v)
-        got_first.set()
-    assert out == [0, 10, 20]
-
-
-def test_pool_stage_keeps_order_and_raises_errors():
-    import time as _time
-
-    from hdrsff.stream import _stage_pool
-
-    def slow_first(x):
-        _time.sleep(0.05 if x == 0 else 0.0)
-        return [x]
-
-    assert list(_stage_pool(iter(range(6)), slow_first, 2)) == list(range(6))
-
-    def boom(x):
-        if x == 3:
-            raise ValueError("bad slice 3")
-        return [x]
-
-    with pytest.raises(ValueError, match="bad slice 3"):
-        list(_stage_pool(iter(range(6)), boom, 2))
-
-
 @pytest.fixture(scope="module")
 def letter_512(tmp_path_factory):
     return _simulated(tmp_path_factory, "letter", 384, 512, 0)
@@ -559,10 +516,9 @@ def test_cli_stream_refuses_the_options_it_does_not_have(acquisition, tmp_path):
         assert r.returncode != 0 and extra[0] in r.stderr and "--stream" in r.stderr, (extra, r.stderr)
         assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
         assert not (tmp_path / "o").exists()
-    from hdrsff.cli import _check_stream_options
+    from hdrsff.options import ReconstructOptions
 
-    _check_stream_options(method="pixel", tonemap="FS-LTMO", grabcut=False, align_still_px=None,
-                          save_radiance=False, save_tonemapped=False)  # local's other names are local
+    ReconstructOptions(tonemap="FS-LTMO").stream_refusals()  # local's other names are local
 
 
 @pytest.mark.parametrize("name", ["stack4", "stack6"])

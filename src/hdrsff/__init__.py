@@ -1,13 +1,16 @@
 """hdrsff: HDR shape-from-focus for optical microscopy.
 
-The pipeline is a chain of small stages, each a module of pure functions over numpy
-arrays: :mod:`hdrsff.io` (stacks in, results out), :mod:`hdrsff.focus` (focus measures,
-focus volume, depth, quad-tree), :mod:`hdrsff.fusion` (all-in-focus image) and
-:mod:`hdrsff.pipeline`, which wires them together (:func:`reconstruct`).
+The reconstruction is a list of small stages (:mod:`hdrsff.stages`; the stream's in
+:mod:`hdrsff.stream`) run by one runner (:mod:`hdrsff.runner`), each stage calling modules of
+pure functions over numpy arrays: :mod:`hdrsff.io` (stacks in), :mod:`hdrsff.response`,
+:mod:`hdrsff.merge`, :mod:`hdrsff.align`, :mod:`hdrsff.tonemap`, :mod:`hdrsff.focus` (focus
+measures, the depth estimate), :mod:`hdrsff.fusion`, :mod:`hdrsff.segment`, and
+:mod:`hdrsff.outputs` (the result files).  :func:`reconstruct` (:mod:`hdrsff.pipeline`) runs them
+all, with :class:`hdrsff.options.ReconstructOptions`.
 """
 from __future__ import annotations
 
-__version__ = "0.1.0"
+from ._version import __version__
 
 __all__ = ["__version__", "reconstruct"]
 

@@ -69,8 +69,8 @@ def reconstruct(
 
     from . import pipeline
 
-    if stream_depth not in ("running", "fast", "batch"):
-        raise HdrsffError(f"--stream-depth must be running, fast or batch, not {stream_depth!r}")
+    from .options import ReconstructOptions
+
     if out_dir.exists() and not out_dir.is_dir():
         raise HdrsffError(f"{out_dir}: exists and is not a folder (--out must be a folder)")
     # the options of the outputs and of --follow, checked before the stack is read (not after the work)
@@ -82,8 +82,21 @@ def reconstruct(
         raise HdrsffError(f"--slices must be at least {MIN_SLICES} (shape from focus needs {MIN_SLICES}), got {slices}")
     if not 0 < follow_timeout < float("inf"):
         raise HdrsffError(f"--follow-timeout must be a positive number of seconds, got {follow_timeout}")
-    pipeline.check_depth_options(window=window, aggregation=aggregation, interpolation=interpolation, median=median,
-                                 threshold_db=threshold_db, response_method=response_method)
+    streaming = follow or stream
+    opts = ReconstructOptions(
+        focus=focus, window=window, method=method, aggregation=aggregation, interpolation=interpolation,
+        median=median, threshold_db=threshold_db, z_step=z_step, pattern=glob,
+        bracket=(bracket or 1) if follow else bracket, tonemap=tonemap, align=align, align_model=align_model,
+        segment=segment, grabcut=grabcut, response=response, response_method=response_method,
+        keep_radiance=save_radiance, stream_depth=stream_depth,
+        **({} if align_still_px is None else {"align_still_px": align_still_px or None}),
+    )
+    if streaming:
+        opts.stream_refusals(save_radiance=save_radiance, save_tonemapped=save_tonemapped,
+                             align_still_px_given=align_still_px is not None)
+        opts.checked_stream()
+    else:
+        opts.checked_batch()
     _preload(report=not no_report, mesh=not no_mesh and mesh_format != "ply")
     with Progress(
         TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
@@ -94,40 +107,27 @@ def reconstruct(
         def progress(stage, done, total):
             bar.update(task, description=stage, completed=done, total=total)
 
-        if follow or stream:
-            _check_stream_options(method=method, tonemap=tonemap, grabcut=grabcut, align_still_px=align_still_px,
-                                  save_radiance=save_radiance, save_tonemapped=save_tonemapped)
+        if streaming:
             from . import io as hio
-            from . import stream as streaming
+            from . import stream as streams
             from .response import Response
 
-            resp = Response.from_csv(response) if response is not None else None
+            if response is not None:
+                opts = opts.replace(response=Response.from_csv(response))
             if follow:
-                src = streaming.follow(stack, z_step=z_step, bracket=bracket or 1, pattern=glob, slices=slices,
-                                       timeout_s=follow_timeout)
+                src = streams.follow(stack, z_step=z_step, bracket=opts.bracket, pattern=glob, slices=slices,
+                                     timeout_s=follow_timeout)
             else:
                 kw = {"pattern": glob} if glob else {}
                 if bracket != 1:
                     kw["bracket"] = bracket
                 loaded = hio.load_stack(stack, z_step=z_step, **kw)
-                src = streaming.stack_slices(loaded)
-            rec = streaming.reconstruct_stream(src, focus=focus, window=window, response=resp, align=align,
-                                               align_model=align_model, progress=progress, source=stack,
-                                               depth=stream_depth, aggregation=aggregation,
-                                               interpolation=interpolation, median=median,
-                                               threshold_db=threshold_db, segment=segment,
-                                               response_method=response_method)
+                src = streams.stack_slices(loaded)
+            rec = streams.reconstruct_stream(src, opts, progress=progress, source=stack)
             if not follow:  # the input's pixel size, for the outputs
                 rec.stack.pixel_size_um, rec.stack.pixel_size_from = loaded.pixel_size_um, loaded.pixel_size_from
         else:
-            rec = pipeline.reconstruct(
-                stack, focus=focus, window=window, method=method, aggregation=aggregation,
-                interpolation=interpolation, median=median, threshold_db=threshold_db, z_step=z_step, pattern=glob,
-                bracket=bracket, align=align, align_model=align_model, segment=segment, grabcut=grabcut,
-                **({} if align_still_px is None else {"align_still_px": align_still_px or None}),
-                tonemap=tonemap, response=response, response_method=response_method, progress=progress,
-                keep_radiance=save_radiance,
-            )
+            rec = pipeline.reconstruct(stack, opts, progress=progress)
         bar.update(task, description="writing")
         paths = pipeline.write_outputs(rec, out_dir, save_radiance=save_radiance, save_tonemapped=save_tonemapped,
                                        mesh=not no_mesh, mesh_format=mesh_format, pixel_size_um=pixel_size,
@@ -138,25 +138,6 @@ def reconstruct(
             f"depth {s['depth_um']['min']:.2f} .. {s['depth_um']['max']:.2f} µm, "
             f"{100 * s['reliable_fraction']:.1f} % reliable; wrote {len(paths)} files to {out_dir}"
         )
-
-
-def _check_stream_options(*, method, tonemap, grabcut, align_still_px, save_radiance, save_tonemapped) -> None:
-    """--stream / --follow: refuse the options the streaming reconstruction does not have (rather than
-    ignore them): each slice is tone-mapped by the streaming FS-LTMO and dropped once measured."""
-    from .tonemap import get as tonemapper
-
-    try:
-        local = tonemapper(tonemap).name == "local"
-    except KeyError:
-        local = False
-    given = [(method != "pixel", f"--method {method}"), (not local, f"--tonemap {tonemap}"),
-             (grabcut, "--grabcut"), (align_still_px is not None, "--align-still-px"),
-             (save_radiance, "--save-radiance"), (save_tonemapped, "--save-tonemapped")]
-    bad = [text for on, text in given if on]
-    if bad:
-        raise HdrsffError(f"{', '.join(bad)}: not available with --stream/--follow (the streaming reconstruction "
-                          f"tone-maps with FS-LTMO, fits the peak per pixel and keeps no slice); "
-                          f"run without --stream for {'it' if len(bad) == 1 else 'them'}")
 
 
 def _preload(*, report: bool, mesh: bool) -> None:

@@ -261,11 +261,11 @@ def depth_map(grey: np.ndarray, z_um, operator: str, *, window: int = 9, hdr: bo
     """Depth (µm) of a grey stack with ``operator``: the pipeline's focus volume
     (:func:`hdrsff.pipeline.focus_volume_of`) then :func:`estimate_depth`, with the defaults, the
     fill's guide (each pixel at its sharpest slice), the focus images (for the halo gate) and the operator's
-    homogeneity degree (for the peak floor, :func:`hdrsff.focus.depth.operator_degree`), as
+    homogeneity degree (for the peak floor, :func:`hdrsff.focus.gates.operator_degree`), as
     :func:`hdrsff.pipeline.reconstruct` passes them, with the halo re-pick where ``reconstruct`` makes
-    it (:func:`hdrsff.focus.depth.repick_drift_for`: HDR focus images and an operator that responds to
+    it (:func:`hdrsff.focus.gates.repick_drift_for`: HDR focus images and an operator that responds to
     a smooth ramp; ``hdr=False`` for a single-exposure stack)."""
-    from .focus.depth import operator_degree, repick_drift_for
+    from .focus.gates import operator_degree, repick_drift_for
     from .fusion import sharpest_slice_image
     from .pipeline import focus_volume_of
 

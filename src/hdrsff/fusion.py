@@ -20,7 +20,7 @@ Two weightings:
   section 2.3): ``w_p = 0.5 + 0.5 tanh(phi (F_p / F_max - 1))`` with
   ``phi = 0.5 (1 + tanh(alpha (R - 13))) / alpha``, ``alpha = 0.2``, ``R`` the reliability in dB
   (3 x 3 median); unreliable pixels get nearly uniform weights (an average of the stack).
-  Deviation: ``R`` is :func:`hdrsff.focus.depth.reliability` (replicate border), and the
+  Deviation: ``R`` is :func:`hdrsff.focus.reliability.reliability` (replicate border), and the
   ``softness`` scales ``phi`` down (``phi / softness``).
 """
 from __future__ import annotations
@@ -148,7 +148,7 @@ def all_in_focus(images, volume, result: DepthResult, *, softness: float = 1.0, 
 def sharpest_slice_image(images, volume) -> np.ndarray:
     """Each pixel's value in its sharpest slice (the argmax of ``volume``): a quick all-in-focus image.
 
-    The depth fill's edge guide (:func:`hdrsff.focus.depth.fill_unreliable`): unlike any one slice of
+    The depth fill's edge guide (:func:`hdrsff.focus.fill.fill_unreliable`): unlike any one slice of
     the stack, it shows every part of the specimen in focus, so its edges are the specimen's edges
     and not the defocused blur of the middle slice.  ``images`` (P, H, W) or (P, H, W, C) on the
     volume's grid; returns float32 (H, W) or (H, W, C).

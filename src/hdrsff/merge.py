@@ -1,4 +1,4 @@
-"""Merge an exposure bracket into a float32 radiance map (issue 3, item 3).
+"""Merge an exposure bracket into a float32 radiance map.
 
 For each pixel the bracket gives one estimate of the radiance per exposure, ``E_j = X_j / t_j``, with
 ``X_j = f^-1(Z_j)`` the relative exposure of the value ``Z_j`` (from a :class:`hdrsff.response.Response`,

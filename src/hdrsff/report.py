@@ -29,7 +29,7 @@ Display choices (deliberate, all stated on the page):
   ``Normalize(vmin, vmax)`` (``floor(256 * t)``, clipped to 0..255), so a pixel's colour is what
   ``matplotlib.colormaps[name](Normalize(vmin, vmax)(v), bytes=True)`` gives (:func:`colorize`).
 * **Reliability** -- Pertuz, Puig & Garcia (IMAVIS 2013) ``R`` in dB as computed by
-  :func:`hdrsff.focus.depth.reliability`; colour range 0 .. its 99.5 percentile.
+  :func:`hdrsff.focus.reliability.reliability`; colour range 0 .. its 99.5 percentile.
 * **3-D surface** -- sampled every ``s``-th pixel in both directions (the pixel at the centre of
   each ``s x s`` block), ``s`` the smallest stride giving at most ``max_surface_points`` vertices
   (:func:`surface_stride`); the texture is the all-in-focus luminance box-averaged over the block
@@ -797,7 +797,7 @@ def _plotly_js() -> str:
 
 def _render(depth, aif, rel, msk, z_um, params, timings, summary, response, bracket, exposures_s,
             title, px, max_surface_points, z_exaggeration, max_side, ctx) -> str:
-    from . import __version__
+    from ._version import __version__
 
     H, W = depth.shape
     grey, inside, thr, reliable_frac = ctx["grey"], ctx["inside"], ctx["threshold"], ctx["reliable_frac"]
@@ -970,7 +970,7 @@ def write_report(path, *, depth_um, all_in_focus, reliability=None, mask=None, z
         The all-in-focus image, float in [0, 1] (values outside are clipped) or an integer image;
         RGB order for colour.
     reliability : (H, W) float array, optional
-        Reliability of the depth in dB (Pertuz et al. 2013, :func:`hdrsff.focus.depth.reliability`).
+        Reliability of the depth in dB (Pertuz et al. 2013, :func:`hdrsff.focus.reliability.reliability`).
     mask : (H, W) bool array, optional
         Specimen (True) / background mask.
     z_um : (P,) array, optional

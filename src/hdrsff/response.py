@@ -1,4 +1,4 @@
-"""Camera response recovery from exposure brackets (issue 3, item 2).
+"""Camera response recovery from exposure brackets.
 
 The camera maps the exposure ``X = E * t`` of a pixel (radiance ``E``, exposure time ``t`` in seconds)
 to an 8-bit value ``Z = f(X)``.  This module recovers the inverse response

@@ -131,7 +131,7 @@ def focus_features(volume, eps_rel: float = 1e-6) -> tuple[np.ndarray, np.ndarra
 
 def _features(v, eps_rel: float = 1e-6):
     """:func:`focus_features` of a checked volume, and ``max_k FM_k`` (its floor mask's input)."""
-    from .focus.depth import argmax_z
+    from .focus.zaxis import argmax_z
 
     idx, vmax = argmax_z(v)  # np.argmax along the strided first axis is 3x slower
     vmax = vmax.astype(np.float32, copy=False)

@@ -1,31 +1,34 @@
-"""Streaming reconstruction: every slice processed once, as it arrives (issue 7).
+"""Streaming reconstruction: every slice processed once, as it arrives.
 
-:func:`reconstruct_stream` takes an iterator of slices -- ``(z_um, frames, exposures_s)``, e.g.
-from :func:`follow` watching a folder the acquisition is still writing (``hdrsff reconstruct
---follow``) or from :func:`stack_slices` over a complete stack -- and does, per slice: merge the
-bracket (:func:`hdrsff.merge.merge_bracket`; the response is calibrated on the first slice's
-bracket unless given), tone-map it (:class:`hdrsff.tonemap.local.StreamingLocal`, FS-LTMO with
-the stack statistics from a first look at the first slice, refined as slices arrive, the base
-smoothed along z over a short look-ahead), register it to the previous slice
-(:func:`hdrsff.align.register_pair` on the radiance), measure focus on its own grid (edge-aware
-aggregation, :func:`hdrsff.focus.depth.aggregate_slice`) and fold the focus map into a
-:class:`StreamingDepth`.  What is kept between slices does not grow with their number: the
-running state of the per-pixel focus maximum, three display images for the all-in-focus image,
-the few slices the tone mapper's look-ahead holds, and the previous slice's radiance for the
-registration.
+:func:`reconstruct_stream` runs its stages through :func:`hdrsff.runner.run` with every per-slice
+stage on threads of its own, over an iterator of slices (:func:`follow` watching an acquisition
+that is still being written, ``hdrsff reconstruct --follow``; :func:`stack_slices` over a complete
+stack, ``--stream``).  What is kept between slices does not grow with their number: the running
+state of the per-pixel focus maximum (:class:`StreamingDepth`), three display images for the
+all-in-focus image, the few slices the tone mapper's look-ahead holds, and the previous slice's
+radiance for the registration.  Each stage against its batch counterpart (:mod:`hdrsff.stages`):
 
-Differences from :func:`hdrsff.pipeline.reconstruct` (the batch pipeline, which sees the whole
-stack), with the default ``depth="running"``: the peak is fitted as the batch fits it, from the
-five samples kept on each side of the maximum (the same values except within five slices of the
-stack's ends, where the batch fit reaches further); Pertuz's reliability sums the fitting error
-over three slices on each side and counts the rest of the curve as error; the bimodality test
-looks for a second peak among the kept samples, above the curve's minimum instead of its median;
-the end and floor gates and the halo re-pick need the whole curve and are not applied (the halo
-gate is); the registration is chained from slice to slice without the stack-wide fit of the
-magnification; there is no segmentation (the mask is the whole frame).  ``depth="fast"`` keeps
-one sample on each side (the three-point fit, the peak-to-mean reliability); ``depth="batch"``
-keeps the focus maps and runs the batch estimator.  The outputs are on the reference (middle)
-slice's grid as formats.md requires.  ``benchmarks/bench_hdr.py`` measures both.
+==================  =======================================  =============================================
+stage               stream                                   batch
+==================  =======================================  =============================================
+calibrate, merge    the response from the first bracket      from up to 6 brackets spread over z
+register            slice to slice, maps composed            every slice to the reference, and a
+                                                             stack-wide magnification fit
+tone-map            FS-LTMO statistics from a first look,    the whole stack's statistics
+                    refined; a short look-ahead along z
+focus               the same per-slice measure and edge-aware aggregation
+depth               the running state: the batch's peak fit  the whole focus curve: also the end and
+                    on 5 samples each side of the maximum,   floor gates and the halo re-pick
+                    reliability over +-3 slices, the halo
+                    gate, the same fill
+segment             none (the whole frame) unless            the specimen mask
+                    ``stream_depth="batch"``
+==================  =======================================  =============================================
+
+``stream_depth="fast"`` keeps one sample on each side of the maximum (the three-point fit, the
+peak-to-mean reliability); ``stream_depth="batch"`` keeps the focus maps and runs the batch
+estimator and segmentation on them.  The outputs are on the reference (middle) slice's grid as
+formats.md requires.  ``benchmarks/bench_hdr.py`` measures both against each other.
 """
 from __future__ import annotations
 
@@ -40,8 +43,9 @@ import numpy as np
 from . import io as hio
 from ._threads import pmap
 from .errors import HdrsffError, InputError
-from .focus.depth import AUTO_HMAX
-from .pipeline import ALIGN_STILL_PX, INTERPOLATIONS
+from .focus.peak import AUTO_HMAX
+from .options import ALIGN_STILL_PX, INTERPOLATIONS, STREAM_DEPTHS
+from .runner import Stage
 
 __all__ = ["StreamingDepth", "reconstruct_stream", "follow", "stack_slices"]
 
@@ -58,11 +62,11 @@ class StreamingDepth:
     :meth:`result` interpolates the peak by the three-point Gaussian fit (Pertuz's ``gauss3P``,
     the parabola through ``ln F`` at ``k - 1, k, k + 1``, non-uniform z allowed) and returns the
     reliability ``20 log10(F_k / mean F)`` (dB): equal, for the depth, to
-    :func:`hdrsff.focus.depth.interpolate_peak` with ``support=1`` on the whole volume away from
+    :func:`hdrsff.focus.peak.interpolate_peak` with ``support=1`` on the whole volume away from
     the stack ends (``tests/test_stream.py``); a peak at the first or last slice stays there.
 
     :meth:`result_adaptive` (``keep >= AUTO_HMAX``, the default) is the batch estimator's fit on
-    the kept neighbours: :func:`hdrsff.focus.depth.interpolate_peak` with ``support="auto"``
+    the kept neighbours: :func:`hdrsff.focus.peak.interpolate_peak` with ``support="auto"``
     (the support adapted to the curve's width, at most ``AUTO_HMAX`` slices on each side, the end
     fit), the same values wherever the maximum is ``keep`` slices or more from both ends, and
     Pertuz's reliability from the fitting error over ``RELIABILITY_HALF`` slices on each side of
@@ -136,7 +140,7 @@ class StreamingDepth:
 
         ``interpolation``: ``"gauss"`` (the three-point Gaussian fit, the parabola through
         ``ln F``), ``"parabola"`` (the three-point parabola through ``F``, as
-        :func:`hdrsff.focus.depth.interpolate_peak`'s ``"parabola"`` with ``support=1``) or
+        :func:`hdrsff.focus.peak.interpolate_peak`'s ``"parabola"`` with ``support=1``) or
         ``"none"`` (the slice of the maximum).
         """
         if interpolation not in INTERPOLATIONS:
@@ -193,7 +197,7 @@ class StreamingDepth:
         """The batch estimator's peak fit, reliability and bimodality test from the kept neighbours.
 
         Returns an :class:`AdaptiveFit`: the fit of
-        :func:`hdrsff.focus.depth.interpolate_peak` with ``support="auto"`` (``interpolation``
+        :func:`hdrsff.focus.peak.interpolate_peak` with ``support="auto"`` (``interpolation``
         ``"gauss"``, or ``"none"`` for the fit's width and height only), evaluated on a window of
         ``2 keep + 1`` slices around each pixel's maximum (shifted to lie inside the stack, so the
         ends are where they are in the stack).  The same values where the maximum is at least
@@ -201,20 +205,21 @@ class StreamingDepth:
         ``2 AUTO_HMAX`` slices from the maximum) and this one uses the samples it kept (the others
         get zero weight).
 
-        Pertuz's reliability (:func:`hdrsff.focus.depth.reliability`) with the fitting error summed
+        Pertuz's reliability (:func:`hdrsff.focus.reliability.reliability`) with the fitting error summed
         over ``RELIABILITY_HALF`` slices on each side of the maximum plus the magnitudes of the rest
         of the curve (the running sum less the window's: those samples are counted as all error),
         which is lower than the exact R where the model's tails reach beyond the window.
         ``window``: the reliability's box (Pertuz's ``nhsize``).
 
-        :func:`hdrsff.focus.depth.bimodal` on the window (the samples not kept at the floor), with
+        :func:`hdrsff.focus.gates.bimodal` on the window (the samples not kept at the floor), with
         the curve's minimum as its floor instead of the median (which a running state cannot keep):
         a second peak within ``keep`` slices of the maximum.  Needs :meth:`adaptive`.
         """
         from concurrent.futures import ThreadPoolExecutor
 
         from ._threads import parallel
-        from .focus.depth import _fit, bimodal
+        from .focus.gates import bimodal
+        from .focus.peak import _fit
 
         if interpolation not in ("gauss", "none"):
             raise ValueError(f"interpolation must be 'gauss' or 'none', not {interpolation!r}")
@@ -277,7 +282,7 @@ class StreamingDepth:
     def _reliability(self, idx, centre, sig, amp_r, window):
         """Pertuz's R (dB) of :meth:`result_adaptive`: the fitting error over ``RELIABILITY_HALF`` slices
         on each side of the maximum, the rest of the curve counted as error."""
-        from .focus.depth import _reliability_of
+        from .focus.reliability import _reliability_of
 
         p = self.n
         h, w = idx.shape
@@ -477,62 +482,48 @@ def _follow_groups(src: Path, *, z_step, bracket, pattern):
     return [g for g in groups if len(g[1]) == bracket or g[2]]
 
 
-def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9, response=None,
-                       align: bool = True, align_model: str = "similarity", progress=None, source=None,
-                       depth: str = "running", aggregation: str = "edge", interpolation: str = "gauss",
-                       median: int = 0, threshold_db: float | None = None, segment: bool = True,
-                       response_method: str = "debevec"):
+def reconstruct_stream(slices: Iterable, options: "ReconstructOptions | None" = None, *, progress=None, source=None,
+                       **overrides):
     """Depth, reliability and the all-in-focus image from slices that arrive one at a time.
 
     Parameters
     ----------
     slices : iterable of ``_Arrived`` (:func:`follow`, :func:`stack_slices`)
         In increasing or decreasing z; each with its frames (one, or an exposure bracket).
-    focus, window :
-        Focus operator (a per-pixel measure of :data:`hdrsff.focus.depth.POINT_OPERATORS`, or any
-        operator, which is then evaluated with its own 3 x 3 support) and aggregation window.
-    aggregation : {"edge", "box"}
-        ``"edge"``: the edge-aware aggregation of the pipeline's default
-        (:func:`hdrsff.focus.depth.aggregate_slice`); ``"box"``: the operator as defined, in its
-        ``window`` box (:func:`hdrsff.focus.focus_volume` of each slice, as the pipeline's
-        ``aggregation="box"``).
-    interpolation : {"gauss", "parabola", "none"}
-        Sub-slice peak interpolation (the method of :func:`hdrsff.focus.depth.interpolate_peak`).
-    median : int
-        Side of a median filter on the final depth map (0 = none).
-    threshold_db : float, optional
-        Reliability threshold (dB) below which a pixel is refilled from its neighbours: Pertuz's
-        reliability (default: ``estimate_depth``'s adaptive threshold), or with ``depth="fast"``
-        the peak-to-mean ratio (default :data:`_PEAK_RATIO_DB`).
-    segment : bool
-        ``depth="batch"``: segment the specimen (otherwise, and in the running state, the mask is
-        every pixel).
-    response : hdrsff.response.Response, optional
-        Camera response for 8-bit brackets; default calibrated on the first slice's bracket by
-        ``response_method`` (:func:`hdrsff.response.calibrate`).
-    align : bool
-        Register every slice to the previous one (``align_model``) and compose.
+    options : hdrsff.options.ReconstructOptions, optional
+        The options (default: the defaults); ``overrides`` replace any of its fields by name, and
+        ``depth=`` is ``stream_depth``.  Read here: ``focus`` (a per-pixel measure of
+        :data:`hdrsff.focus.aggregate.POINT_OPERATORS`, or any operator but the stack ones, then
+        evaluated with its own 3 x 3 support), ``window``, ``aggregation`` (``"edge"``: the
+        edge-aware aggregation, :func:`hdrsff.focus.aggregate.aggregate_slice`; ``"box"``: the
+        operator as defined), ``interpolation``, ``median``, ``threshold_db`` (Pertuz's reliability,
+        default ``estimate_depth``'s adaptive threshold; with ``stream_depth="fast"`` the
+        peak-to-mean ratio, default :data:`_PEAK_RATIO_DB`), ``segment`` (``stream_depth="batch"``
+        only), ``response`` (a :class:`hdrsff.response.Response`; default calibrated on the first
+        slice's bracket by ``response_method``), ``align`` / ``align_model`` (every slice
+        registered to the previous one, and the maps composed) and ``stream_depth``:
+
+        * ``"running"`` (default): the per-pixel running state, memory independent of the number
+          of slices; the peak fitted as the batch estimator fits it, on the ``AUTO_HMAX``
+          neighbours kept on each side of every pixel's maximum, with Pertuz's reliability from
+          that fit, its adaptive threshold and the batch's fill
+          (:meth:`StreamingDepth.result_adaptive`; needs equally spaced slices, else as
+          ``"fast"``; ``interpolation="parabola"`` too).
+        * ``"fast"``: the running state with one neighbour on each side, the three-point fit and
+          the peak-to-mean reliability (:meth:`StreamingDepth.result`): less work per slice and
+          ~0.5 s less after the last one at 1024 x 768, less accurate.
+        * ``"batch"``: every slice's focus map and focus image are kept (two float32 stacks) and,
+          once the last slice is in, the batch estimator :func:`hdrsff.focus.depth.estimate_depth`
+          runs on them with the pipeline's settings (adaptive peak fit, Pertuz's reliability, the
+          end, bimodality, floor and halo gates, the halo re-pick, the fill) and the specimen is
+          segmented (:func:`hdrsff.segment.segment_specimen`, beside it): close to the batch
+          defaults' accuracy from the streamed slices, for memory that grows with the number of
+          slices and ~1 s more after the last one on two cores.  FS-LTMO then keeps its first
+          look's statistics (one mapping for the stack: the halo test compares window means
+          across z).  The all-in-focus image is still blended at the running peak.
     progress : callable(stage, done, total), optional
     source : path, optional
         What the slices came from (for ``summary.json``).
-    depth : {"running", "fast", "batch"}
-        ``"running"`` (default): the per-pixel running state, memory independent of the number of
-        slices; the peak fitted as the batch estimator fits it, on the ``AUTO_HMAX`` neighbours kept
-        on each side of every pixel's maximum, with Pertuz's reliability from that fit, its
-        adaptive threshold and the batch's fill (:meth:`StreamingDepth.result_adaptive`; needs
-        equally spaced slices, else as ``"fast"``; ``interpolation="parabola"`` too).
-        ``"fast"``: the running state with one neighbour on each side, the three-point fit and the
-        peak-to-mean reliability (:meth:`StreamingDepth.result`): less work per slice and ~0.5 s
-        less after the last one at 1024 x 768, less accurate.
-        ``"batch"``: every slice's focus map and focus image are kept (two float32 stacks) and,
-        once the last slice is in, the batch estimator :func:`hdrsff.focus.depth.estimate_depth`
-        runs on them with the pipeline's settings (adaptive peak fit, Pertuz's reliability, the
-        end, bimodality, floor and halo gates, the halo re-pick, the fill) and the specimen is
-        segmented (:func:`hdrsff.segment.segment_specimen`, beside it): close to the batch
-        defaults' accuracy from the streamed slices, for memory that grows with the number of
-        slices and ~1 s more after the last one on two cores.  FS-LTMO then keeps its first look's
-        statistics (one mapping for the stack: the halo test compares window means across z).
-        The all-in-focus image is still blended at the running peak.
 
     Returns
     -------
@@ -543,72 +534,214 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
     -----
     A pixel is reliable when its peak-to-mean ratio reaches ``_PEAK_RATIO_DB`` and (three slices
     or more) the halo test of the batch depth estimation does not mark it
-    (:class:`hdrsff.focus.depth.HaloState`, folded as the slices arrive, its window statistics
+    (:class:`hdrsff.focus.gates.HaloState`, folded as the slices arrive, its window statistics
     registered like the focus maps); unreliable pixels are refilled as in the batch.  The batch's
-    re-pick of halo peaks (:func:`hdrsff.focus.depth.halo_repick`) is not done: it needs the whole
+    re-pick of halo peaks (:func:`hdrsff.focus.gates.halo_repick`) is not done: it needs the whole
     focus curve and the window means of every slice, which the running state does not keep.
     """
-    from .align import MODELS, Alignment, PairRegistrar, coverage_mask, unwarp_slice, warp_slice
-    from .focus import focus_volume, get_operator
-    from .focus.depth import (EDGE_SIGMA_RANGE, FILL_SIGMA_RANGE, POINT_OPERATORS, DepthResult, HaloState,
-                              _adaptive_threshold, aggregate_slice, fill_unreliable, index_to_z)
-    from ._threads import workers
-    from .merge import merge_bracket
-    from .pipeline import Reconstruction, _Timer, check_depth_options
-    from .response import calibrate
-    from .tonemap.local import StreamingLocal
+    from .options import ReconstructOptions
+    from .runner import Work, run
 
-    try:
-        op = get_operator(focus)
-    except KeyError as e:
-        raise HdrsffError(str(e.args[0])) from None
-    if op.kind == "stack":
-        raise HdrsffError(f"streaming: {op.name} is a stack operator (it needs the neighbouring slices); pick another")
-    if align_model not in MODELS:
-        raise HdrsffError(f"unknown alignment model {align_model!r}; choose one of {', '.join(MODELS)}")
-    if depth not in STREAM_DEPTHS:
-        raise HdrsffError(f"--stream-depth must be one of {', '.join(STREAM_DEPTHS)}, not {depth!r}")
-    check_depth_options(window=window, aggregation=aggregation, interpolation=interpolation, median=median,
-                        threshold_db=threshold_db, response_method=response_method)
-    box = aggregation == "box"
-    depth_mode = depth  # (``depth`` is the depth map below)
-    keep = depth_mode == "batch"
-    kept_maps: list = []  # depth="batch": the focus maps (slice-0 grid) and focus images (own grid)
-    kept_images: list = []
-    progress = progress or (lambda *a: None)
-    timer = _Timer()
-    pw = 1 if op.name in POINT_OPERATORS else 3
-    inv = -0.5 / EDGE_SIGMA_RANGE ** 2
-    r = window // 2
+    if "depth" in overrides:
+        overrides["stream_depth"] = overrides.pop("depth")
+    opts = ReconstructOptions.of(options, **overrides).checked_stream()
+    work = Work(opts, progress)
+    work.source = source
+    _stream_state(work)
+    run([
+        Arrive(),        # each slice numbered as it arrives (the reading pulled on a thread of its own)
+        MergeSlice(),    # its bracket -> radiance (the response calibrated on the first bracket)
+        ChainRegister(),  # registered to the slice before it (a still stack stays unresampled)
+        ToneMapSlice(),  # the streaming FS-LTMO: display and focus images, a short look-ahead
+        FocusMap(),      # its focus map and halo statistics, onto the first slice's grid
+        FoldDepth(),     # folded into the running depth state and the all-in-focus images
+        StreamDepth(),   # after the last slice: the peak fit, reliability, gates and fill
+        OntoReference(),  # onto the reference (middle) slice's grid
+    ], work, slices, threaded=True)
+    return _stream_reconstruction(work)
 
-    state = StreamingDepth(keep=None if depth == "running" else 1)
-    halo_state = HaloState(window)  # the batch depth's halo gate, folded slice by slice
-    arrived: list = []
-    maps: list[np.ndarray] = []  # slice-0 grid -> slice k
-    pairs: list[dict] = []
-    # registration at <= 256 px: 3-4x cheaper than the batch's 512 px for the same depth (drifting screw,
-    # 512 x 384, drift 10 px + 0.25 %/slice: depth RMSE 0.358 vs 0.366 z-steps over the covered pixels,
-    # largest corner error 0.90 vs 0.79 px -- the chain has no stack-wide magnification fit either way)
-    registrar = PairRegistrar(model=align_model, max_size=STREAM_REGISTRATION_SIZE, still_px=ALIGN_STILL_PX)
-    disp_best = disp_before = disp_after = disp_last = None
-    shape = channels = dtype = None
 
-    def focus_maps(item):
-        """Focus map and halo statistics of slice k on its own grid, then with its display image
-        onto the slice-0 grid (a stage of its own, on two threads: the next slices' are computed
-        while the consumer folds the last ones into the running state)."""
+class Arrive(Stage):
+    """Numbers each slice as it arrives; on a thread of its own, it pulls the reading (or the
+    following of a folder) ahead of the merge."""
+
+    name = "read"
+
+    def __init__(self):
+        self.n = 0
+
+    def push(self, work, item):
+        k, self.n = self.n, self.n + 1
+        return [(k, item)]
+
+
+class MergeSlice(Stage):
+    """One slice's bracket merged into radiance (:func:`hdrsff.merge.merge_bracket`), two slices at
+    once; the response is calibrated on the first slice's bracket unless given (16-bit input is
+    linear).  A slice of one frame passes as its colour and grey images (plain SFF).  Checks that
+    every frame has the first one's size and type.  Leaves ``geom`` (the first frame's shape,
+    dtype, channels) and ``response``."""
+
+    name = "merge"
+    threads = 2
+
+    def __init__(self):
+        import threading
+
+        self.calibrated = threading.Event()
+
+    def push(self, work, item):
+        from .merge import merge_bracket
+        from .response import Response, calibrate
+
+        k, sl = item
+        frames = sl.frames
+        if k == 0:
+            first = np.asarray(frames[0])
+            work.geom = dict(shape=first.shape[:2], dtype=first.dtype, channels=1 if first.ndim == 2 else first.shape[2],
+                             linear16=np.dtype(first.dtype).itemsize > 1)
+            r = work.options.response
+            work.response = Response.from_csv(r) if isinstance(r, (str, Path)) else r
+        else:
+            self.calibrated.wait()
+        geom = work.geom
+        try:
+            for a in frames:
+                a = np.asarray(a)
+                if a.shape[:2] != tuple(geom["shape"]) or a.dtype != geom["dtype"] or \
+                        (1 if a.ndim == 2 else a.shape[2]) != geom["channels"]:
+                    raise HdrsffError(f"{sl.sources[0].source}: frame size/type differs from the first slice's")
+            with work.timer("merge"):
+                if len(frames) > 1:
+                    if any(e is None for e in sl.exposures_s):
+                        raise HdrsffError(f"{sl.sources[0].source}: no exposure time for an image of the "
+                                          f"bracket at z={sl.z_um:g} um")
+                    br = np.stack(frames)
+                    if k == 0 and work.response is None and not geom["linear16"]:
+                        try:
+                            work.response = calibrate([br], [sl.exposures_s], work.options.response_method)
+                        except ValueError as e:
+                            raise HdrsffError(f"{sl.sources[0].source}: camera response calibration "
+                                              f"failed: {e}") from None
+                    self.calibrated.set()
+                    if work.response is None and not geom["linear16"]:
+                        raise HdrsffError(f"{sl.sources[0].source}: an exposure bracket after single frames")
+                    rad = merge_bracket(br, sl.exposures_s, None if geom["linear16"] else work.response).radiance
+                    return [(k, sl, rad, None)]
+                self.calibrated.set()
+                # one frame per slice (plain SFF): no merge, no tone mapping
+                return [(k, sl, None, (hio.to_float(frames[0]), hio.to_gray(frames[0])))]
+        finally:
+            self.calibrated.set()
+
+
+class ChainRegister(Stage):
+    """Each slice registered to the one before it (:class:`hdrsff.align.PairRegistrar` on the
+    radiance, or on the grey images made linear, at :data:`STREAM_REGISTRATION_SIZE` px), the maps
+    composed into slice 0's grid -> slice k; a still stack is not resampled (the chain is used from
+    the slice it is found moving at).  Leaves ``registrar``."""
+
+    name = "register"
+
+    def __init__(self):
+        self.prev_map = np.eye(2, 3)  # slice-0 grid -> the last slice, as used
+        self.raw_map = np.eye(2, 3)  # the same as registered
+        self.registrar = None
+
+    def push(self, work, item):
+        from .align import PairRegistrar
+
+        o = work.options
+        if self.registrar is None:
+            # registration at <= 256 px: 3-4x cheaper than the batch's 512 px for the same depth
+            # (drifting screw, 512 x 384, drift 10 px + 0.25 %/slice: depth RMSE 0.358 vs 0.366 z-steps
+            # over the covered pixels, largest corner error 0.90 vs 0.79 px -- the chain has no
+            # stack-wide magnification fit either way)
+            work.registrar = self.registrar = PairRegistrar(model=o.align_model, max_size=STREAM_REGISTRATION_SIZE,
+                                                            still_px=ALIGN_STILL_PX)
+        k, sl, rad, plain = item
+        with work.timer("register"):
+            lin = rad if rad is not None else np.power(plain[1], np.float32(2.2))
+            m, info = self.registrar.push(lin) if o.align else (None, None)
+            if m is not None:
+                self.raw_map = (np.vstack([m, [0, 0, 1]]) @ np.vstack([self.raw_map, [0, 0, 1]]))[:2]
+                self.prev_map = self.raw_map if self.registrar.moving else np.eye(2, 3)
+                info = {"slice": k, "neighbour": k - 1,
+                        **{a: b for a, b in info.items() if a in ("method", "cc", "note")}}
+        return [(k, sl, rad, plain, self.prev_map.copy(), info)]
+
+
+class ToneMapSlice(Stage):
+    """The streaming FS-LTMO (:class:`hdrsff.tonemap.local.StreamingLocal`): the stack statistics
+    from a first look at the first slice, refined as slices arrive, the base smoothed along z over a
+    short look-ahead; it gives each slice's display and log-encoded focus images.  Single frames
+    pass untouched."""
+
+    name = "tonemap"
+
+    def __init__(self):
+        self.tm = None
+        self.meta: dict = {}
+
+    def push(self, work, item):
+        from .tonemap.local import StreamingLocal
+
+        k, sl, rad, plain, m_k, info = item
+        self.meta[k] = (sl, m_k, info)
+        if plain is not None:
+            return [(k, *self.meta.pop(k), *plain)]
+        with work.timer("tonemap"):
+            if self.tm is None:
+                # stream_depth="batch": one mapping for the whole stack (the first look's statistics, not
+                # refined as slices arrive): the batch estimator's halo test compares the focus images'
+                # window means across z, which a mapping that changes from slice to slice shifts (screw,
+                # 70 frames: depth RMSE 1.953 refined -> 1.758 z-steps; the running state's 2.881 -> 2.874)
+                self.tm = StreamingLocal([rad], focus=True, refine=work.options.stream_depth != "batch")
+            out = self.tm.push(rad)
+        return [(j, *self.meta.pop(j), v, g) for j, v, g in out]
+
+    def finish(self, work):
+        if self.tm is None:
+            return []
+        with work.timer("tonemap"):
+            out = self.tm.finish()
+        return [(j, *self.meta.pop(j), v, g) for j, v, g in out]
+
+
+class FocusMap(Stage):
+    """One slice's focus map and halo statistics on its own grid, then with its display image onto
+    slice 0's grid; on several threads (the next slices' are computed while the last ones are
+    folded into the running state).  ``stream_depth="batch"`` keeps the focus image too."""
+
+    name = "focus"
+
+    def __init__(self):
+        from ._threads import workers
+
+        self.threads = workers()
+
+    def push(self, work, item):
+        from .align import warp_slice
+        from .focus import focus_volume
+        from .focus.aggregate import EDGE_SIGMA_RANGE, POINT_OPERATORS, aggregate_slice
+
+        o = work.options
+        op = o.operator()
+        keep = o.stream_depth == "batch"
         k, sl, m_k, info, display, focus_img = item
-        with timer("focus"):
-            if box:  # the operator as defined, in its window (the pipeline's aggregation="box")
-                f = focus_volume(focus_img[None], op.name, window)[0]
+        with work.timer("focus"):
+            if o.aggregation == "box":  # the operator as defined, in its window (the pipeline's aggregation="box")
+                f = focus_volume(focus_img[None], op.name, o.window)[0]
             else:
+                pw = 1 if op.name in POINT_OPERATORS else 3
                 f = focus_volume(focus_img[None], op.name, pw)[0]
-                f = aggregate_slice(f, focus_img, r, inv) if r > 0 else f
-            # the halo test's window statistics, own grid (depth="batch": the batch estimator's)
-            hm, hs = (None, None) if keep else halo_state.statistics(focus_img)
-        if align and k > 0 and not _identity(m_k):
-            with timer("align"):
-                shp = geom["shape"]
+                r = o.window // 2
+                f = aggregate_slice(f, focus_img, r, -0.5 / EDGE_SIGMA_RANGE ** 2) if r > 0 else f
+            # the halo test's window statistics, own grid (stream_depth="batch": the batch estimator's)
+            hm, hs = (None, None) if keep else work.halo_state.statistics(focus_img)
+        if o.align and k > 0 and not _identity(m_k):
+            with work.timer("align"):
+                shp = work.geom["shape"]
                 f = warp_slice(f, m_k, shp, interpolation=cv2.INTER_LINEAR, clip=False)
                 if not keep:
                     hm = warp_slice(hm, m_k, shp, interpolation=cv2.INTER_LINEAR, clip=False)
@@ -616,242 +749,220 @@ def reconstruct_stream(slices: Iterable, *, focus: str = "SML", window: int = 9,
                 display = warp_slice(display, m_k, shp, interpolation=cv2.INTER_CUBIC)
         return [(k, sl, m_k, info, display, f, hm, hs, focus_img if keep else None)]
 
-    def measure(k: int, display: np.ndarray, f: np.ndarray, hm: np.ndarray, hs: np.ndarray):
-        """Slice k's focus map (slice-0 grid) -> the running state; its display image likewise."""
-        nonlocal disp_best, disp_before, disp_after, disp_last
-        with timer("depth"):
-            was_prev = state.index == k - 1 if k > 0 else None
-            new = state.push(f, arrived[k].z_um)
-            if hm is not None:
-                halo_state.fold(hm, hs, new)
-            d3 = display if display.ndim == 3 else display[..., None]
-            if k == 0:
-                disp_best = d3.copy()
-                disp_before = d3.copy()
-                disp_after = d3.copy()
-            else:
-                np.copyto(disp_after, d3, where=was_prev[..., None])
-                np.copyto(disp_before, disp_last, where=new[..., None])
-                np.copyto(disp_best, d3, where=new[..., None])
-                np.copyto(disp_after, d3, where=new[..., None])
-            disp_last = d3
 
-    # a pipeline of threads: read/decode -> merge (2) -> register -> tone map -> focus maps -> (this thread)
-    # the running depth state
-    import threading
+class FoldDepth(Stage):
+    """Each slice's focus map folded into the running depth state (:class:`StreamingDepth`) and the
+    halo gate's state (:class:`hdrsff.focus.gates.HaloState`), in this thread, in order; the display
+    images at every pixel's running peak and its two neighbours kept for the all-in-focus image.
+    Leaves ``state``, ``halo_state``, ``arrived``, ``maps`` (slice-0 grid -> slice k), ``pairs``,
+    the displays, and with ``stream_depth="batch"`` the kept focus maps and images."""
 
-    geom: dict = {}
-    resp_box = [response]
-    prev_map = [np.eye(2, 3)]  # slice-0 grid -> the last slice, as used
-    raw_map = [np.eye(2, 3)]  # the same as registered
+    name = "depth"
+    threads = 0
 
-    calibrated = threading.Event()
+    def __init__(self):
+        self.started = False
 
-    def merge(item):
-        k, sl = item
-        frames = sl.frames
-        if k == 0:
-            first = np.asarray(frames[0])
-            geom.update(shape=first.shape[:2], dtype=first.dtype, channels=1 if first.ndim == 2 else first.shape[2],
-                        linear16=np.dtype(first.dtype).itemsize > 1)
-        else:
-            calibrated.wait()
-        try:
-            for a in frames:
-                a = np.asarray(a)
-                if a.shape[:2] != tuple(geom["shape"]) or a.dtype != geom["dtype"] or \
-                        (1 if a.ndim == 2 else a.shape[2]) != geom["channels"]:
-                    raise HdrsffError(f"{sl.sources[0].source}: frame size/type differs from the first slice's")
-            with timer("merge"):
-                if len(frames) > 1:
-                    if any(e is None for e in sl.exposures_s):
-                        raise HdrsffError(f"{sl.sources[0].source}: no exposure time for an image of the "
-                                          f"bracket at z={sl.z_um:g} um")
-                    br = np.stack(frames)
-                    if k == 0 and resp_box[0] is None and not geom["linear16"]:
-                        try:
-                            resp_box[0] = calibrate([br], [sl.exposures_s], response_method)
-                        except ValueError as e:
-                            raise HdrsffError(f"{sl.sources[0].source}: camera response calibration "
-                                              f"failed: {e}") from None
-                    calibrated.set()
-                    if resp_box[0] is None and not geom["linear16"]:
-                        raise HdrsffError(f"{sl.sources[0].source}: an exposure bracket after single frames")
-                    rad = merge_bracket(br, sl.exposures_s, None if geom["linear16"] else resp_box[0]).radiance
-                    return [(k, sl, rad, None)]
-                calibrated.set()
-                # one frame per slice (plain SFF): no merge, no tone mapping
-                return [(k, sl, None, (hio.to_float(frames[0]), hio.to_gray(frames[0])))]
-        finally:
-            calibrated.set()
-
-    def register(item):
-        k, sl, rad, plain = item
-        with timer("register"):
-            lin = rad if rad is not None else np.power(plain[1], np.float32(2.2))
-            m, info = registrar.push(lin) if align else (None, None)
-            if m is not None:
-                raw_map[0] = (np.vstack([m, [0, 0, 1]]) @ np.vstack([raw_map[0], [0, 0, 1]]))[:2]
-                # a still stack is not resampled: the chain is used from the slice it is found moving at
-                prev_map[0] = raw_map[0] if registrar.moving else np.eye(2, 3)
-                info = {"slice": k, "neighbour": k - 1,
-                        **{a: b for a, b in info.items() if a in ("method", "cc", "note")}}
-        return [(k, sl, rad, plain, prev_map[0].copy(), info)]
-
-    tm_box: list = [None]
-    meta: dict = {}
-
-    def tone(item):
-        k, sl, rad, plain, m_k, info = item
-        meta[k] = (sl, m_k, info)
-        if plain is not None:
-            return [(k, *meta.pop(k), *plain)]
-        with timer("tonemap"):
-            if tm_box[0] is None:
-                # depth="batch": one mapping for the whole stack (the first look's statistics, not refined as
-                # slices arrive): the batch estimator's halo test compares the focus images' window means
-                # across z, which a mapping that changes from slice to slice shifts (screw, 70 frames: depth
-                # RMSE 1.953 refined -> 1.758 z-steps; the running state's 2.881 -> 2.874)
-                tm_box[0] = StreamingLocal([rad], focus=True, refine=not keep)
-            out = tm_box[0].push(rad)
-        return [(j, *meta.pop(j), v, g) for j, v, g in out]
-
-    def tone_finish():
-        if tm_box[0] is None:
-            return []
-        with timer("tonemap"):
-            out = tm_box[0].finish()
-        return [(j, *meta.pop(j), v, g) for j, v, g in out]
-
-    stage = _stage(enumerate(slices), None)  # reading / decoding in its own thread
-    stage = _stage_pool(stage, merge, 2)  # brackets merged two at a time, in order
-    stage = _stage(stage, register)
-    stage = _stage(stage, tone, tone_finish)
-    # two slices at a time: the tone mapper's last slices come at once at the end of the stack
-    stage = _stage_pool(stage, focus_maps, workers())
-    n = 0
-    while True:
-        with timer("wait"):
-            item = next(stage, None)
-        if item is None:
-            break
+    def push(self, work, item):
         j, sl, m_j, info, v, f, hm, hs, img = item
-        if j == 0:
-            shape, dtype, channels = geom["shape"], geom["dtype"], geom["channels"]
-        arrived.append(sl)
-        maps.append(m_j)
+        work.arrived.append(sl)
+        work.maps.append(m_j)
         if info is not None:
-            pairs.append(info)
-        measure(j, v, f, hm, hs)
-        if keep:
-            kept_maps.append(f)
-            kept_images.append(img)
-        n += 1
-        progress("streaming", n, n)
-    state.ring.clear()  # the last maps, kept for the next slice's neighbours: no slice comes
-    if n == 0:
-        raise HdrsffError(f"{source}: no slice arrived")
-    if n < hio.MIN_SLICES:
-        raise HdrsffError(f"{source}: only {n} slice(s) arrived; shape from focus needs at least {hio.MIN_SLICES}")
-    P = n
-    ref = P // 2
-    z = np.array([a.z_um for a in arrived], np.float64)
-    order_ok = np.all(np.diff(z) > 0) or np.all(np.diff(z) < 0)
-    if P > 1 and not order_ok:
-        raise HdrsffError(f"{source}: streaming needs the slices in increasing (or decreasing) z order")
-    with timer("depth"):
-        adaptive = False
-        fit_sigma = None
-        if depth_mode == "running" and interpolation != "parabola" and state.adaptive():
-            adaptive = True
-            fit = state.result_adaptive(interpolation, window)
-            sub, rel, idx, valid, fit_sigma = fit.subslice, fit.reliability, fit.index, fit.valid, fit.sigma
-        else:
-            sub, rel, idx = state.result("gauss" if keep else interpolation)
-        # all-in-focus: the display at the peak, blended with its neighbour towards the sub-slice peak
-        t = (sub - idx.astype(np.float32))[..., None]
-        aif = np.where(t >= 0, disp_best * (1 - t) + disp_after * t, disp_best * (1 + t) - disp_before * t)
-        aif = np.clip(aif, 0, 1).astype(np.float32)
-        guide = disp_best.mean(axis=-1)
-        batch = mask0 = None
-        if keep:  # the batch estimator on the kept slices (slice-0 grid)
-            hdr = any(len(a.frames) > 1 for a in arrived)
-            batch, mask0 = _batch_depth(kept_maps, kept_images, maps if align else None, z, op.name, window, guide,
-                                        hdr, interpolation=interpolation, median=int(median),
-                                        threshold_db=threshold_db, segment=segment)
-            kept_maps.clear()
-            kept_images.clear()
-            depth0, rel, reliable, sub, idx = batch.depth, batch.reliability, batch.reliable, batch.subslice, batch.index
-        else:
-            if adaptive:  # Pertuz's reliability, the batch's adaptive threshold and fill
-                thr = _adaptive_threshold(rel, valid, threshold_db)
-                reliable = valid & (rel >= np.float32(thr)) & ~fit.bimodal
+            work.pairs.append(info)
+        k = len(work.arrived) - 1
+        with work.timer("depth"):
+            state = work.state
+            was_prev = state.index == k - 1 if k > 0 else None
+            new = state.push(f, sl.z_um)
+            if hm is not None:
+                work.halo_state.fold(hm, hs, new)
+            d3 = v if v.ndim == 3 else v[..., None]
+            if k == 0:
+                work.disp_best, work.disp_before, work.disp_after = d3.copy(), d3.copy(), d3.copy()
             else:
-                thr = _PEAK_RATIO_DB if threshold_db is None else float(threshold_db)
-                reliable = rel >= np.float32(thr)
-            if P >= 3:  # peaks that are a brighter neighbour's defocused edge (hdrsff.focus.depth.halo)
-                reliable &= ~halo_state.result()
-            depth0 = index_to_z(sub, z)  # the fractional index runs along the arrival order
-            depth0 = fill_unreliable(depth0, reliable, guide, median=int(median),
-                                     **({"sigma_range": FILL_SIGMA_RANGE} if adaptive else {}))
-    # onto the reference slice's grid: slice-0 grid -> ref grid is maps[ref]^-1
-    mats = np.stack(maps)
-    moved = align and not all(_identity(m) for m in mats)  # a still stack is not resampled
-    to_ref = np.linalg.inv(np.vstack([mats[ref], [0, 0, 1]]))
-    ref_maps = np.stack([(np.vstack([m, [0, 0, 1]]) @ to_ref)[:2] for m in mats])  # ref grid -> slice k
-    with timer("align"):
-        def onto_ref(img, interp):
-            return unwarp_slice(img, mats[ref], shape, interpolation=interp) if moved and ref > 0 else img
+                np.copyto(work.disp_after, d3, where=was_prev[..., None])
+                np.copyto(work.disp_before, work.disp_last, where=new[..., None])
+                np.copyto(work.disp_best, d3, where=new[..., None])
+                np.copyto(work.disp_after, d3, where=new[..., None])
+            work.disp_last = d3
+        if work.options.stream_depth == "batch":
+            work.kept_maps.append(f)
+            work.kept_images.append(img)
+        work.progress("streaming", k + 1, k + 1)
+        return []
 
-        depth = onto_ref(depth0, cv2.INTER_LINEAR)
-        rel = onto_ref(rel, cv2.INTER_LINEAR)
-        aif = np.clip(onto_ref(aif, cv2.INTER_CUBIC), 0, 1)
-        if aif.ndim == 2:
-            aif = aif[..., None]
-        reliable = onto_ref(reliable.astype(np.float32), cv2.INTER_LINEAR) > 0.5
-        sub_r = onto_ref(sub, cv2.INTER_LINEAR)
-        idx_r = np.rint(onto_ref(idx.astype(np.float32), cv2.INTER_NEAREST)).astype(np.int32)
-    if channels == 1:
-        aif = aif[..., 0]
-    cov = coverage_mask(ref_maps, shape) if moved else np.ones(shape, bool)
-    reliable &= cov
-    mask = np.ones(shape, bool) if mask0 is None else onto_ref(mask0.astype(np.float32), cv2.INTER_NEAREST) > 0.5
-    result = DepthResult(depth=depth.astype(np.float32), index=idx_r, subslice=sub_r.astype(np.float32),
-                         reliability=rel.astype(np.float32), reliable=reliable,
-                         peak=onto_ref(state.best if batch is None else batch.peak, cv2.INTER_LINEAR),
-                         sigma=(onto_ref(batch.sigma, cv2.INTER_LINEAR) if batch is not None else
-                                np.ones(shape, np.float32) if fit_sigma is None else
-                                onto_ref(fit_sigma, cv2.INTER_LINEAR)),
-                         z=z.astype(np.float32), threshold_db=thr if batch is None else batch.threshold_db)
-    st = hio.Stack(Path(source) if source is not None else Path("."),
-                   [hio.Slice(a.z_um, list(a.sources)) for a in arrived], int(shape[0]), int(shape[1]),
-                   int(channels), np.dtype(dtype), kind="follow", z_from="stream")
-    alignment = None
-    if moved and P > 1:
-        scale = np.array([float(np.sqrt(abs(np.linalg.det(m[:, :2])))) for m in ref_maps])
-        c = np.array([(shape[1] - 1) / 2.0, (shape[0] - 1) / 2.0, 1.0])
-        shift = np.array([m @ c - c[:2] for m in ref_maps])
-        alignment = Alignment(ref_maps, ref, cov, scale, shift, np.ones(P), align_model, pairs, [], 1.0)
+    def finish(self, work):
+        work.state.ring.clear()  # the last maps, kept for the next slice's neighbours: no slice comes
+        return []
+
+
+def _stream_state(work) -> None:
+    """The running states the stream's stages fold into (before the first slice)."""
+    from .focus.gates import HaloState
+
+    mode = work.options.stream_depth
+    work.state = StreamingDepth(keep=None if mode == "running" else 1)
+    work.halo_state = HaloState(work.options.window)  # the batch depth's halo gate, folded slice by slice
+    work.arrived, work.maps, work.pairs, work.kept_maps, work.kept_images = [], [], [], [], []
+
+
+class StreamDepth(Stage):
+    """After the last slice: the peak fit and reliability from the running state
+    (:meth:`StreamingDepth.result_adaptive`, or the three-point :meth:`StreamingDepth.result`), the
+    threshold, the halo gate and the fill (:func:`hdrsff.focus.fill.fill_unreliable`); with
+    ``stream_depth="batch"`` the batch estimator on the kept maps instead (:func:`_batch_depth`).
+    The all-in-focus image is blended at the running peak.  On slice 0's grid, in arrival order.
+    Leaves ``depth0``, ``rel``, ``reliable``, ``sub``, ``idx``, ``fit_sigma``, ``batch``, ``mask0``,
+    ``aif``, ``threshold``, ``adaptive``."""
+
+    name = "depth"
+    whole_stack = True
+
+    def finish(self, work):
+        from .focus.zaxis import index_to_z
+        from .focus.fill import FILL_SIGMA_RANGE, fill_unreliable
+        from .focus.reliability import _adaptive_threshold
+
+        o, state, source = work.options, work.state, work.source
+        n = len(work.arrived)
+        if n == 0:
+            raise HdrsffError(f"{source}: no slice arrived")
+        if n < hio.MIN_SLICES:
+            raise HdrsffError(f"{source}: only {n} slice(s) arrived; shape from focus needs at least {hio.MIN_SLICES}")
+        z = work.z = np.array([a.z_um for a in work.arrived], np.float64)
+        if n > 1 and not (np.all(np.diff(z) > 0) or np.all(np.diff(z) < 0)):
+            raise HdrsffError(f"{source}: streaming needs the slices in increasing (or decreasing) z order")
+        keep = o.stream_depth == "batch"
+        with work.timer("depth"):
+            work.adaptive, work.fit_sigma, work.batch, work.mask0 = False, None, None, None
+            if o.stream_depth == "running" and o.interpolation != "parabola" and state.adaptive():
+                work.adaptive = True
+                fit = state.result_adaptive(o.interpolation, o.window)
+                sub, rel, idx, valid, work.fit_sigma = fit.subslice, fit.reliability, fit.index, fit.valid, fit.sigma
+            else:
+                sub, rel, idx = state.result("gauss" if keep else o.interpolation)
+            # all-in-focus: the display at the peak, blended with its neighbour towards the sub-slice peak
+            t = (sub - idx.astype(np.float32))[..., None]
+            b, bf, af = work.disp_best, work.disp_before, work.disp_after
+            aif = np.where(t >= 0, b * (1 - t) + af * t, b * (1 + t) - bf * t)
+            work.aif = np.clip(aif, 0, 1).astype(np.float32)
+            guide = b.mean(axis=-1)
+            if keep:  # the batch estimator on the kept slices (slice-0 grid)
+                hdr = any(len(a.frames) > 1 for a in work.arrived)
+                work.batch, work.mask0 = _batch_depth(work.kept_maps, work.kept_images, work.maps if o.align else None,
+                                                      z, o.operator().name, o.window, guide, hdr,
+                                                      interpolation=o.interpolation, median=int(o.median),
+                                                      threshold_db=o.threshold_db, segment=o.segment)
+                work.kept_maps.clear()
+                work.kept_images.clear()
+                bt = work.batch
+                depth0, rel, reliable, sub, idx = bt.depth, bt.reliability, bt.reliable, bt.subslice, bt.index
+                work.threshold = bt.threshold_db
+            else:
+                if work.adaptive:  # Pertuz's reliability, the batch's adaptive threshold and fill
+                    thr = _adaptive_threshold(rel, valid, o.threshold_db)
+                    reliable = valid & (rel >= np.float32(thr)) & ~fit.bimodal
+                else:
+                    thr = _PEAK_RATIO_DB if o.threshold_db is None else float(o.threshold_db)
+                    reliable = rel >= np.float32(thr)
+                if n >= 3:  # peaks that are a brighter neighbour's defocused edge (hdrsff.focus.gates.halo)
+                    reliable &= ~work.halo_state.result()
+                depth0 = index_to_z(sub, z)  # the fractional index runs along the arrival order
+                depth0 = fill_unreliable(depth0, reliable, guide, median=int(o.median),
+                                         **({"sigma_range": FILL_SIGMA_RANGE} if work.adaptive else {}))
+                work.threshold = thr
+        work.depth0, work.rel, work.reliable, work.sub, work.idx = depth0, rel, reliable, sub, idx
+        return []
+
+
+class OntoReference(Stage):
+    """The maps of :class:`StreamDepth`, on slice 0's grid, resampled onto the reference (middle)
+    slice's grid as formats.md requires (where the stack moved), with the pixels some slice never
+    covers marked unreliable.  Leaves ``result`` (:class:`hdrsff.focus.depth.DepthResult`),
+    ``mask``, ``all_in_focus`` and ``alignment``."""
+
+    name = "align"
+    whole_stack = True
+
+    def finish(self, work):
+        from .align import Alignment, coverage_mask, unwarp_slice
+        from .focus.depth import DepthResult
+
+        o, geom = work.options, work.geom
+        shape, channels = geom["shape"], geom["channels"]
+        P = len(work.arrived)
+        ref = P // 2
+        mats = np.stack(work.maps)
+        moved = o.align and not all(_identity(m) for m in mats)  # a still stack is not resampled
+        to_ref = np.linalg.inv(np.vstack([mats[ref], [0, 0, 1]]))
+        ref_maps = np.stack([(np.vstack([m, [0, 0, 1]]) @ to_ref)[:2] for m in mats])  # ref grid -> slice k
+        batch = work.batch
+        with work.timer("align"):
+            def onto_ref(img, interp):
+                return unwarp_slice(img, mats[ref], shape, interpolation=interp) if moved and ref > 0 else img
+
+            depth = onto_ref(work.depth0, cv2.INTER_LINEAR)
+            rel = onto_ref(work.rel, cv2.INTER_LINEAR)
+            aif = np.clip(onto_ref(work.aif, cv2.INTER_CUBIC), 0, 1)
+            if aif.ndim == 2:
+                aif = aif[..., None]
+            reliable = onto_ref(work.reliable.astype(np.float32), cv2.INTER_LINEAR) > 0.5
+            sub_r = onto_ref(work.sub, cv2.INTER_LINEAR)
+            idx_r = np.rint(onto_ref(work.idx.astype(np.float32), cv2.INTER_NEAREST)).astype(np.int32)
+        if channels == 1:
+            aif = aif[..., 0]
+        cov = coverage_mask(ref_maps, shape) if moved else np.ones(shape, bool)
+        reliable &= cov
+        work.mask = np.ones(shape, bool) if work.mask0 is None else \
+            onto_ref(work.mask0.astype(np.float32), cv2.INTER_NEAREST) > 0.5
+        sigma = (onto_ref(batch.sigma, cv2.INTER_LINEAR) if batch is not None else
+                 np.ones(shape, np.float32) if work.fit_sigma is None else onto_ref(work.fit_sigma, cv2.INTER_LINEAR))
+        work.result = DepthResult(depth=depth.astype(np.float32), index=idx_r, subslice=sub_r.astype(np.float32),
+                                  reliability=rel.astype(np.float32), reliable=reliable,
+                                  peak=onto_ref(work.state.best if batch is None else batch.peak, cv2.INTER_LINEAR),
+                                  sigma=sigma, z=work.z.astype(np.float32), threshold_db=work.threshold)
+        work.all_in_focus = aif.astype(np.float32)
+        work.alignment = None
+        if moved and P > 1:
+            scale = np.array([float(np.sqrt(abs(np.linalg.det(m[:, :2])))) for m in ref_maps])
+            c = np.array([(shape[1] - 1) / 2.0, (shape[0] - 1) / 2.0, 1.0])
+            shift = np.array([m @ c - c[:2] for m in ref_maps])
+            work.alignment = Alignment(ref_maps, ref, cov, scale, shift, np.ones(P), o.align_model, work.pairs, [], 1.0)
+        return []
+
+
+def _stream_reconstruction(work):
+    """The :class:`hdrsff.pipeline.Reconstruction` of a streaming run, with the parameters it used."""
+    from .pipeline import Reconstruction
+
+    o, geom, result, batch = work.options, work.geom, work.result, work.batch
+    P = len(work.arrived)
+    st = hio.Stack(Path(work.source) if work.source is not None else Path("."),
+                   [hio.Slice(a.z_um, list(a.sources)) for a in work.arrived], int(geom["shape"][0]),
+                   int(geom["shape"][1]), int(geom["channels"]), np.dtype(geom["dtype"]), kind="follow",
+                   z_from="stream")
+    adaptive, interpolation = work.adaptive, o.interpolation
     params = {
-        "mode": "stream", "focus": op.name, "window": int(window), "depth": depth_mode,
+        "mode": "stream", "focus": o.operator().name, "window": int(o.window), "depth": o.stream_depth,
         "method": ("pixel (streaming, batch estimator)" if batch is not None else
                    "pixel (streaming, adaptive fit)" if adaptive else "pixel (streaming, 3-point)"),
-        "aggregation": aggregation,
+        "aggregation": o.aggregation,
         "interpolation": ({"gauss": "gauss3P", "parabola": "parabola3P", "none": "none"}[interpolation]
                           if batch is None and not adaptive else interpolation),
-        "median": int(median),
+        "median": int(o.median),
         "reliability": ("Pertuz (dB)" if batch is not None else
                         f"Pertuz (dB, +-{RELIABILITY_HALF} slices)" if adaptive else "peak-to-mean (dB)"),
-        "threshold_db": result.threshold_db, "segment": batch is not None and bool(segment),
-        "response_method": None if response is not None else str(response_method).lower(),
-        "align": alignment is not None,
-        "align_model": align_model if alignment is not None else None,
-        "align_reason": registrar.reason if align and P > 1 else None, "hdr": any(len(a.frames) > 1 for a in arrived),
-        "tonemap": "local (streaming)", "reference_slice": int(ref),
+        "threshold_db": result.threshold_db, "segment": batch is not None and bool(o.segment),
+        "response_method": None if o.response is not None else str(o.response_method).lower(),
+        "align": work.alignment is not None,
+        "align_model": o.align_model if work.alignment is not None else None,
+        "align_reason": work.registrar.reason if o.align and P > 1 else None,
+        "hdr": any(len(a.frames) > 1 for a in work.arrived),
+        "tonemap": "local (streaming)", "reference_slice": int(P // 2),
     }
-    return Reconstruction(depth=result.depth, reliability=result.reliability, mask=mask,
-                          all_in_focus=aif.astype(np.float32), result=result, stack=st, params=params,
-                          timings=timer.t, hdr=None, alignment=alignment)
+    return Reconstruction(depth=result.depth, reliability=result.reliability, mask=work.mask,
+                          all_in_focus=work.all_in_focus, result=result, stack=st, params=params,
+                          timings=work.timer.t, hdr=None, alignment=work.alignment, options=o)
 
 
 def _identity(m) -> bool:
@@ -865,7 +976,8 @@ def _batch_depth(fmaps, images, maps, z, op_name: str, window: int, guide, hdr: 
     ``maps``, slice-0 grid -> slice k, or None), and the specimen mask (None without ``segment``); index and
     sub-slice in arrival order."""
     from .align import warp_slice
-    from .focus.depth import estimate_depth, operator_degree, repick_drift_for
+    from .focus.depth import estimate_depth
+    from .focus.gates import operator_degree, repick_drift_for
     from .segment import segment_specimen
 
     p = len(fmaps)
@@ -897,69 +1009,9 @@ def _batch_depth(fmaps, images, maps, z, op_name: str, window: int, guide, hdr: 
     return res, mask
 
 
-STREAM_DEPTHS = ("running", "fast", "batch")
-"""The depth estimators of :func:`reconstruct_stream` (``depth=``, ``--stream-depth``)."""
-
 STREAM_REGISTRATION_SIZE = 256
 """Working size (px, longer side) of the stream's slice-to-slice registration."""
 
 _PEAK_RATIO_DB = 3.0
 """Pixels whose focus peak is less than this far (dB) above the curve's mean are refilled from
 reliable neighbours (a flat curve: no texture, or saturated in every exposure)."""
-
-
-def _stage(items, fn=None, finish=None, maxsize: int = 2):
-    """Run one stage of the stream in its own thread: ``fn(item)`` -> list of outputs for each input
-    (``None``: pass the items through, e.g. to pull a reading generator in the background), then
-    ``finish()`` -> the last outputs.  Yields the outputs in order; an exception in the stage is
-    raised in the consumer."""
-    import queue
-    import threading
-
-    q: queue.Queue = queue.Queue(maxsize=maxsize)
-    end = object()
-
-    def run():
-        try:
-            for it in items:
-                for out in ([it] if fn is None else fn(it)):
-                    q.put(out)
-            if finish is not None:
-                for out in finish():
-                    q.put(out)
-            q.put(end)
-        except BaseException as e:  # noqa: BLE001 - re-raised in the consumer
-            q.put(_Failed(e))
-
-    threading.Thread(target=run, name="hdrsff-stream", daemon=True).start()
-    while True:
-        out = q.get()
-        if out is end:
-            return
-        if isinstance(out, _Failed):
-            raise out.error
-        yield out
-
-
-@dataclass
-class _Failed:
-    error: BaseException
-
-
-def _stage_pool(items, fn, workers: int = 2):
-    """Like :func:`_stage` with ``fn`` on ``workers`` threads at once; outputs stay in input order,
-    each passed on as soon as it and the ones before it are done (a :func:`_stage` submits the
-    inputs as they arrive, at most ``workers`` ahead of the output)."""
-    from concurrent.futures import ThreadPoolExecutor
-
-    ex = ThreadPoolExecutor(workers, thread_name_prefix="hdrsff-stage")
-    futures = _stage(items, lambda it: [ex.submit(fn, it)], maxsize=workers)
-
-    def run():
-        try:
-            for fut in futures:
-                yield from fut.result()
-        finally:
-            ex.shutdown(wait=False, cancel_futures=True)
-
-    return _stage(run(), None)

@@ -345,12 +345,12 @@ def markdown(val: Validation) -> str:
 
 def parse_options(pairs) -> dict:
     """``["tonemap=logarithmic", "align=false"]`` -> ``{"tonemap": "logarithmic", "align": False}``
-    (the keywords of :func:`hdrsff.pipeline.reconstruct`; values as JSON where they parse, else strings)."""
-    import inspect
+    (the fields of :class:`hdrsff.options.ReconstructOptions`; values as JSON where they parse, else strings)."""
+    import dataclasses
 
-    from .pipeline import reconstruct
+    from .options import ReconstructOptions
 
-    allowed = set(inspect.signature(reconstruct).parameters) - {"source", "progress"}
+    allowed = {f.name for f in dataclasses.fields(ReconstructOptions)}
     out = {}
     for p in pairs or ():
         if "=" not in p:

@@ -239,7 +239,7 @@ def _datetime(value, what: str) -> str:
 
 
 def _record2(meta: dict | None) -> dict:
-    from . import __version__
+    from ._version import __version__
 
     meta = dict(meta or {})
     unknown = sorted(set(meta) - set(META_KEYS))

@@ -609,7 +609,10 @@ def test_take_on_row_blocks_and_threaded_row_evaluation_are_exact(monkeypatch):
         return fit, D.fill_unreliable(D.index_to_z(fit[0], z), reliable, guide)
 
     threaded, depth = run()
-    monkeypatch.setattr(D, "parallel", lambda fn, items, n=None: [fn(i) for i in items])
+    from hdrsff.focus import fill as fill_module, peak as peak_module
+
+    for module in (peak_module, fill_module):  # the fits' column blocks, the fill's upsampling phases
+        monkeypatch.setattr(module, "parallel", lambda fn, items, n=None: [fn(i) for i in items])
     monkeypatch.setattr(_threads, "workers", lambda: 1)  # _by_rows: one block
     serial, depth1 = run()
     for a, b in zip(threaded, serial):

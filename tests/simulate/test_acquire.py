@@ -1,4 +1,4 @@
-"""Simulator: the supersampled render that drift studies need (issue 5)."""
+"""Simulator: the supersampled render that drift studies need."""
 import numpy as np
 import pytest
 

@@ -30,7 +30,9 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from .depth import PEAK_FLOOR_DB, DepthResult, _check_volume, _finish, _take
+from .depth import DepthResult, _finish
+from .gates import PEAK_FLOOR_DB
+from .zaxis import _check_volume, _take
 
 __all__ = [
     "DEFAULT_MIN_BLOCK",

@@ -551,7 +551,7 @@ def write_acquisition(acq: Acquisition, out_dir, *, overwrite: bool = False) -> 
     """
     import tifffile
 
-    from .. import __version__
+    from .._version import __version__
     from ..errors import HdrsffError
 
     out = Path(out_dir)

@@ -10,15 +10,22 @@ Public API:
   2.6), the default ``"local"`` operator, offline and streaming;
 * helpers :func:`luminance`, :func:`guided_filter`, :func:`gamma_encode`.
 
-Operators live one family per module and register themselves on import: :mod:`.basic`
-(``none``: log radiance), :mod:`.local` (``local``).  The rest of the paper's Table 2 comes in
-later modules.
+Modules, lowest first (each imports only modules above it in this list):
+
+* :mod:`.primitives` -- luminance, colour restoration, display encodings, the guided filter,
+  stack statistics, synthetic brackets; imports nothing of the package;
+* :mod:`._ht` -- HDR-Toolbox statistics shared by the global and local operators;
+* :mod:`.registry` -- :func:`register`, :func:`get` and the dispatcher :func:`tonemap_stack`;
+* the operator families, which register themselves on import: :mod:`.basic` (``none``: log
+  radiance; it also re-exports the primitives), :mod:`.local` (``local``), :mod:`.global_ops`,
+  :mod:`.local_ops` and :mod:`.fusion` (``mertens``).
 """
 from __future__ import annotations
 
-from . import registry
+from . import primitives, registry  # noqa: F401
 from . import basic, local, global_ops, local_ops, fusion  # noqa: F401  (register the operators)
-from .basic import gamma_encode, guided_filter, luminance, none_tonemap, rec709_encode, restore_colour
+from .basic import none_tonemap
+from .primitives import gamma_encode, guided_filter, luminance, rec709_encode, restore_colour
 from .local import LocalStats, StreamingLocal, fs_ltmo_decompose, local_tonemap
 from .registry import DEFAULT, ToneMapper, get, register, tonemap_stack
 

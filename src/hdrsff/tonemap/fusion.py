@@ -16,7 +16,8 @@ HT ``Tmo/MertensTMO.m`` with ``Tmo/util/MertensWellExposedness.m``, ``MertensSat
 ``MertensContrast.m`` and ``LaplacianPyramids/``; spec ``shared/spec/hdr.md`` section 2.2,
 operator 7.  The output is already display-encoded (registered ``encoding="display"``).
 
-When only radiance is available, :func:`synthesize_brackets` builds the bracket as HT's
+When only radiance is available, :func:`synthesize_brackets` (defined in :mod:`.primitives`, which
+the dispatcher uses too, and re-exported here) builds the bracket as HT's
 ``GenerateExposureBracketing`` does (1 f-stop apart, gamma 2.2) and :func:`mertens_from_radiance`
 fuses it.
 
@@ -30,7 +31,7 @@ import math
 import cv2
 import numpy as np
 
-from .basic import luminance
+from .primitives import luminance, synthesize_brackets
 from .registry import register
 
 __all__ = [
@@ -285,71 +286,6 @@ def mertens_tonemap(brackets, exposures_s, *, w_exposedness: float = 1.0, w_satu
     for p in range(raw.shape[0]):
         raw[p] = _normalise(raw[p], normalise)
     return raw
-
-
-# --------------------------------------------------------------------------------------------
-# Synthetic brackets from radiance
-# --------------------------------------------------------------------------------------------
-def synthesize_brackets(radiance, *, fstop_step: float = 1.0, gamma: float = 2.2, q_lo: float = 0.001,
-                        q_hi: float = 0.999) -> tuple[np.ndarray, np.ndarray]:
-    """An LDR exposure bracket rendered from HDR radiance, as HT's ``GenerateExposureBracketing``.
-
-    With ``L_lo``, ``L_hi`` the ``q_lo`` and ``q_hi`` quantiles of the positive luminance over the
-    **whole stack**, the exposures are ``t_i = 2^i`` for
-    ``i = -(floor(log2 L_hi) + 1), ..., 1 - ceil(log2 L_lo)`` in steps of ``fstop_step`` (the
-    darkest leaves ``L_hi`` unclipped, the brightest lifts ``L_lo`` to about 1), and exposure
-    ``i`` is ``clip((t_i C)^(1/gamma), 0, 1)`` per channel (HT-old
-    ``Tmo/util/GenerateExposureBracketing.m``; spec section 2.2, operator 7: 1 f-stop apart,
-    gamma 2.2).
-
-    Parameters
-    ----------
-    radiance : ndarray (P, H, W) or (P, H, W, 3)
-        Relative radiance.
-    fstop_step : float
-        Spacing of the exposures in f-stops (1, as ``MertensTMO`` asks).
-    gamma : float
-        Encoding gamma of the synthetic camera (2.2).
-    q_lo, q_hi : float
-        Quantiles of the positive luminance that the bracket must cover (0.1 %, 99.9 %).
-
-    Returns
-    -------
-    brackets : ndarray, float32, (P, E, H, W[, 3]) in [0, 1]
-    exposures : ndarray, float64, (E,), relative exposure times ``2^i`` ("seconds" for a unit
-        radiance scale).
-
-    Notes
-    -----
-    Deviation: HT computes the exposures per image; a focal stack needs one bracket shape
-    (E exposures for every slice) and a real acquisition uses the same times for every slice,
-    so the quantiles are taken over the whole stack.  HT-new's default ``'histogram'``
-    sampling (greedy covering, not 1 stop apart) is not reproduced.  An all-black stack gets the
-    single exposure 1.
-    """
-    rad = np.asarray(radiance, dtype=np.float32)
-    if not (rad.ndim == 3 or (rad.ndim == 4 and rad.shape[-1] == 3)):
-        raise ValueError(f"radiance must be (P, H, W) or (P, H, W, 3), got shape {rad.shape}")
-    if not np.isfinite(rad).all():
-        raise ValueError("radiance contains NaN or infinite values")
-    if fstop_step <= 0 or gamma <= 0:
-        raise ValueError(f"fstop_step and gamma must be positive, got {fstop_step}, {gamma}")
-    rad = np.maximum(rad, 0)
-    lum = luminance(rad, colour=rad.ndim == 4)
-    pos = lum[lum > 0]
-    if pos.size == 0:
-        t = np.array([1.0])
-    else:
-        lo, hi = np.quantile(pos.astype(np.float64), [q_lo, q_hi])
-        i_min = -(math.floor(math.log2(hi)) + 1)
-        i_max = 1 - math.ceil(math.log2(lo))
-        n = int(math.floor((i_max - i_min) / fstop_step + 1e-9)) + 1
-        t = 2.0 ** (i_min + fstop_step * np.arange(max(n, 1)))
-    inv_g = np.float32(1.0 / gamma)
-    out = np.empty((rad.shape[0], t.size) + rad.shape[1:], np.float32)
-    for e, te in enumerate(t):
-        out[:, e] = np.clip(np.power(rad * np.float32(te), inv_g), 0.0, 1.0)
-    return out, t
 
 
 def mertens_from_radiance(radiance, *, fstop_step: float = 1.0, gamma: float = 2.2, **params) -> np.ndarray:

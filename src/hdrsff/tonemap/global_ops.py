@@ -65,7 +65,7 @@ import numpy as np
 from ._ht import HT_LOGMEAN_DELTA, log_mean, reinhard_alpha, reinhard_white_point
 from ._ht import max_quart as ht_quantile
 from ._ht import stat_values
-from .basic import as_mask, luminance, masked_values, stack_quantiles
+from .primitives import as_mask, luminance, masked_values, stack_quantiles
 from .registry import register
 
 FERWERDA_RGB = (1.05, 0.97, 1.27)

@@ -37,8 +37,8 @@ from typing import Sequence
 
 import numpy as np
 
-from .basic import (as_mask, encode, guided_filter, log_luminance, luminance,
-                    relative_epsilon, restore_colour, stack_quantiles)
+from .primitives import (as_mask, encode, guided_filter, log_luminance, luminance,
+                         relative_epsilon, restore_colour, stack_quantiles)
 from .registry import register
 
 # Spec 2.6 defaults (also the keyword defaults below; kept here so tests and callers can read them).
@@ -433,8 +433,6 @@ def local_outputs(radiance, *, decades: float = SFF_DECADES, to_ref=None, to_nat
     -------
     display : float32, (P, H, W) or (P, H, W, 3), in [0, 1];  focus : float32, (P, H, W), in [0, 1].
     """
-    from .basic import encode, luminance, restore_colour
-
     rad = np.asarray(radiance, dtype=np.float32)
     if not (rad.ndim == 3 or (rad.ndim == 4 and rad.shape[-1] == 3)):
         raise ValueError(f"radiance must be a (P, H, W) or (P, H, W, 3) stack, got shape {rad.shape}")

@@ -41,6 +41,8 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
+from .primitives import as_mask, encode, luminance, restore_colour, synthesize_brackets
+
 KINDS = ("stack", "frame", "bracket")
 CHANNELS = ("luminance", "colour")
 ENCODINGS = ("gamma", "rec709", "display")
@@ -230,8 +232,6 @@ def tonemap_stack(radiance, name: str = DEFAULT, *, mask=None, brackets=None, ex
     -------
     V : ndarray, float32, (P, H, W) or (P, H, W, 3), display values in [0, 1], not quantised.
     """
-    from .basic import as_mask, encode, luminance, restore_colour
-
     entry = get(name)
     unknown = sorted(set(params) - set(entry.params))
     if unknown:
@@ -244,8 +244,6 @@ def tonemap_stack(radiance, name: str = DEFAULT, *, mask=None, brackets=None, ex
     if entry.kind == "bracket":
         if brackets is None and radiance is not None:
             # radiance only: synthesise each slice's bracket (1 f-stop apart, gamma 2.2), as HT's MertensTMO does
-            from .fusion import synthesize_brackets
-
             brackets, t_syn = synthesize_brackets(_check_radiance(radiance))
             exposures_s = np.broadcast_to(np.asarray(t_syn, np.float64), np.asarray(brackets).shape[:2])
         if brackets is None or exposures_s is None:

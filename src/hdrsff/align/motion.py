@@ -9,15 +9,11 @@ image by the same similarity.  So the question "does the stack move?" is asked o
 consistency of the fit, not of its size:
 
 * every neighbour pair's fitted map ``M_ab`` (from the quick registration) is evaluated on tiles
-  of the blur-equalised registration images: per tile ``i`` the Gauss-Newton normal equations
-  ``H_i`` and score ``s_i = sum_tile J^T w r`` of the similarity (+ gain) at ``M_ab``;
-* the uncertainty of the fitted parameters is the cluster-robust ("sandwich") covariance with the
-  tiles as clusters, ``H^-1 (sum_i e_i e_i^T) H^-1 * G / (G - n)``, ``H = sum_i H_i``,
-  ``e_i = s_i - H_i H^-1 sum_j s_j`` (White 1980, Econometrica 48:817; Liang & Zeger 1986,
-  Biometrika 73:13; small-sample factor of the ``HC1`` form).  Noise gives every tile a small score;
-  a real motion leaves all tiles agreeing at ``M_ab``; a defocus artefact leaves the tiles that
-  drove the fit disagreeing with those that did not, so its uncertainty is as large as the
-  artefact itself;
+  of the blur-equalised registration images, and the uncertainty of its parameters is the
+  cluster-robust ("sandwich") covariance with the tiles as clusters
+  (:mod:`hdrsff.align.uncertainty`).  Noise gives every tile a small score; a real motion leaves
+  all tiles agreeing at ``M_ab``; a defocus artefact leaves the tiles that drove the fit
+  disagreeing with those that did not, so its uncertainty is as large as the artefact itself;
 * the motion of slice ``k`` relative to the reference is that of the composed map, and its
   covariance the sum of the covariances of the pairs of its chain (independent pairs); the stack
   is moving when some slice's corner displacement is both beyond ``still_px`` and beyond
@@ -25,127 +21,22 @@ consistency of the fit, not of its size:
 
 The test costs one blur equalisation and one residual per pair at the probe's working size (the
 registration has computed everything else).
+
+:func:`align_if_moving` aligns a stack only where the test finds it moving; :class:`ChainTest`
+runs the test along a chain of slices that arrive one at a time.
 """
 from __future__ import annotations
 
 import math
+import warnings
 
 import cv2
 import numpy as np
 
-from . import align as _al
-
-_TILE = 32  # px of the working grid: larger than the structures whose defocus looks like motion
-_MIN_TILE_WEIGHT = 0.02  # a tile whose weight sum is below this fraction of a full tile is left out
-
-
-def _params_of(m, centre) -> np.ndarray:
-    """Similarity parameters ``(tx, ty, a, b)`` of a 2 x 3 map about ``centre``: ``m(x) = c + t + [[1 + a, -b],
-    [b, 1 + a]] (x - c)`` (the nearest similarity: the mean of the diagonal, half the skew)."""
-    m = np.asarray(m, np.float64)
-    c = np.asarray(centre, np.float64)
-    t = m[:, :2] @ c + m[:, 2] - c
-    a = 0.5 * (m[0, 0] + m[1, 1]) - 1.0
-    b = 0.5 * (m[1, 0] - m[0, 1])
-    return np.array([t[0], t[1], a, b])
-
-
-def _block_sum(x: np.ndarray, t: int) -> np.ndarray:
-    h, w = x.shape
-    ny, nx = h // t, w // t
-    return x[:ny * t, :nx * t].reshape(ny, t, nx, t).sum(axis=(1, 3), dtype=np.float64).ravel()
-
-
-def pair_statistics(sa, sb, m, weight=None, *, tile: int = _TILE, equalise: bool = True, bands=((1.0, 3.0),)) -> list:
-    """Parameters of the pair map ``m`` (a's working grid -> b's) and their cluster-robust covariance.
-
-    Returns ``theta`` (``(tx, ty, a, b)`` of ``m`` after one more Gauss-Newton step), ``cov`` (4 x 4
-    sandwich covariance), ``cov_model`` (the model-based ``H^-1 s^2``, for comparison) and
-    ``tiles`` (how many tiles entered).
-    """
-    if equalise and sa.ladder is not None and sb.ladder is not None:
-        ea, eb = _al._equalised_pair(sa, sb, m, window=_al._WINDOW)
-    else:
-        ea, eb = sa.norm, sb.norm
-    return [pair_band(_al._representation(ea, band), _al._representation(eb, band), m, weight, tile) for band in bands]
-
-
-def pair_band(ra, rb, m, weight, tile):
-    """The statistics of :func:`pair_statistics` on two registration images ``ra``, ``rb`` (a's grid
-    and b's) at the map ``m``, weighted by ``weight`` (a's grid, or None), tiles of ``tile`` px."""
-    h, w = ra.shape
-    c = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
-    m = np.asarray(m, np.float64)
-    bw = cv2.warpAffine(rb, m, (w, h), flags=cv2.INTER_LANCZOS4 | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REFLECT)
-    valid = cv2.warpAffine(np.ones((h, w), np.float32), m, (w, h), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
-                           borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-    wt = valid
-    b_ = 4
-    if min(h, w) > 4 * b_:
-        wt[:b_] = 0
-        wt[-b_:] = 0
-        wt[:, :b_] = 0
-        wt[:, -b_:] = 0
-    if weight is not None:
-        wt = wt * np.asarray(weight, np.float32)
-    bb = float((wt * bw * bw).sum(dtype=np.float64))
-    g = float((wt * ra * bw).sum(dtype=np.float64)) / bb if bb > 0 else 1.0
-    gxa, gya = _al._grad(ra)
-    gxb, gyb = _al._grad(bw)
-    gx = 0.5 * (gxa + np.float32(g) * gxb)
-    gy = 0.5 * (gya + np.float32(g) * gyb)
-    r = ra - np.float32(g) * bw
-    X = (np.arange(w, dtype=np.float32) - np.float32(c[0]))[None, :]
-    Y = (np.arange(h, dtype=np.float32) - np.float32(c[1]))[:, None]
-    J = [gx, gy, gx * X + gy * Y, gy * X - gx * Y, bw]
-    n = len(J)
-    wsum = _block_sum(wt, tile)
-    keep = wsum >= _MIN_TILE_WEIGHT * tile * tile
-    G = int(keep.sum())
-    Ht = np.empty((G, n, n))
-    st = np.empty((G, n))
-    for i in range(n):
-        wj = wt * J[i]
-        st[:, i] = _block_sum(wj * r, tile)[keep]
-        for j in range(i, n):
-            Ht[:, i, j] = Ht[:, j, i] = _block_sum(wj * J[j], tile)[keep]
-    H = Ht.sum(axis=0)
-    s = st.sum(axis=0)
-    out = {"theta": _params_of(m, c), "cov": None, "cov_model": None, "tiles": G}
-    if G <= n + 1:
-        return out
-    try:
-        Hi = np.linalg.inv(H)
-    except np.linalg.LinAlgError:
-        return out
-    d = Hi @ s
-    e = st - Ht @ d
-    meat = e.T @ e * (G / (G - n))
-    cov = Hi @ meat @ Hi
-    tot = float(wsum[keep].sum())
-    s2 = float((wt * r * r).sum(dtype=np.float64)) / max(tot, 1e-12)
-    out["theta"] = out["theta"] + d[:4]
-    out["cov"] = cov[:4, :4]
-    out["cov_model"] = (Hi * s2)[:4, :4]
-    return out
-
-
-def _too_small(shape, tile: int = _TILE) -> bool:
-    """Whether a working grid holds too few tiles for the cluster-robust covariance of the five fitted
-    parameters (similarity + gain) however textured it is: there, only the motion's size can decide."""
-    return (shape[0] // tile) * (shape[1] // tile) <= 6
-
-
-def corners_jacobian(shape) -> np.ndarray:
-    """(4 corners, 2, 4): displacement of each corner of an ``(h, w)`` grid per similarity parameter."""
-    h, w = shape
-    c = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
-    out = []
-    for x, y in ((0, 0), (w - 1, 0), (0, h - 1), (w - 1, h - 1)):
-        dx, dy = x - c[0], y - c[1]
-        out.append([[1.0, 0.0, dx, -dy], [0.0, 1.0, dy, dx]])
-    return np.array(out)
-
+from .alignment import Alignment, AlignmentWarning
+from .pair import _one_line
+from .stack import _pmap, estimate_alignment
+from .uncertainty import _TILE, _params_of, _too_small, corners_jacobian, pair_statistics
 
 _BANDS = ((1.0, 3.0), (2.0, 6.0))  # px: the registration band and one twice as coarse
 Z_MOVING = 18.0
@@ -186,7 +77,7 @@ def motion_test(state: dict, working_scale: float, still_px: float, *, z_moving:
         return pair_statistics(slices[used], slices[b], m, wa, tile=tile, bands=_BANDS)
 
     todo = [b for _, b in order]
-    results = dict(zip(todo, _al._pmap(one, todo, state.get("workers", 1))))
+    results = dict(zip(todo, _pmap(one, todo, state.get("workers", 1))))
     ref = int(state["reference"])
     S, D = {ref: np.zeros((4, 4))}, {ref: np.zeros(4)}
     for _, b in order:
@@ -309,3 +200,78 @@ class ChainTest:
             return f"still: no slice moves beyond the tolerance {self.still_px:g} px"
         return (f"still: fitted motion {d['motion_px']:.2f} px (slice {d['slice']}) is not significant "
                 f"(distance {d['z']:.1f}, moving beyond {self.z_moving:g})")
+
+
+STILL_PX = 0.2
+"""A stack whose maps move no corner of the reference grid by more than this many pixels is taken
+as registered (:func:`align_if_moving`)."""
+
+
+PROBE_SIZE = 256
+"""Working size (px, longer side) of the motion probe of :func:`align_if_moving`."""
+
+
+def align_if_moving(images, *, still_px: float | None = STILL_PX, probe_size: int = PROBE_SIZE,
+                    max_size: int = 512, report: dict | None = None, **kwargs) -> tuple[Alignment | None, float]:
+    """Align a stack only where it moves: a cheap registration and a motion test first, the full
+    registration if needed.
+
+    The stack is registered at ``probe_size`` px (:func:`estimate_alignment`, about a quarter of
+    the work at 512 px).  It is taken as registered, and ``(None, motion)`` returned so that
+    nothing is resampled, when no slice's map moves a corner of the reference grid by more than
+    ``still_px`` (:attr:`Alignment.motion_px`, full-resolution pixels) *or* when the motion the
+    probe fitted is not distinguishable from defocus change: :func:`motion_test`
+    compares each slice's composed motion with its uncertainty from the spatial consistency of the
+    pair fits (tiles as clusters) and their agreement across two bands.  Otherwise the stack is
+    registered at ``max_size`` and ``(alignment, motion)`` returned.
+
+    Why the test: defocus changes what a blurred pad, a height step or a bevel highlight looks
+    like, and registration reads that as motion: the probe alone read 1.4-8.4 px on
+    independent_sim's still scenes (all resampled, chip's depth RMSE 0.763 -> 1.110 z-steps).  With
+    the test none of those, nor the simulator's still specimens (seeds 0-2), nor the WLSR stacks is
+    resampled; the drifting scenes and a 0.6 px drift still are (figures in :data:`Z_MOVING`).
+
+    Why a tolerance of 0.2 px: on the simulator (512 x 384, 14 slices, HDR, seed 0, supersample 2)
+    leaving a drift of 0.25 px at the extreme slices uncorrected changes the depth RMSE by
+    -0.1 % (screw) and +1.7 % (dome), 0.5 px by +0.9 % / +9.4 %, 1 px by +10 % / +30 %
+    (``benchmarks/align_accuracy.py --still``).
+
+    Parameters
+    ----------
+    images, kwargs
+        As :func:`estimate_alignment` (``linear=`` the radiance for HDR input).
+    still_px : float or None
+        Motion tolerance in pixels of the full-resolution grid; None: always align at
+        ``max_size`` (no test).
+    probe_size, max_size : int
+        Working sizes of the probe and of the alignment.
+    report : dict, optional
+        Receives ``reason`` (one line: why the stack was or was not resampled), and ``z``,
+        ``sigma_px``, ``slice`` of the test.
+    """
+    report = {} if report is None else report
+    if still_px is None:
+        al = estimate_alignment(images, max_size=max_size, **kwargs)
+        report["reason"] = "aligned: always (no still test)"
+        return al, al.motion_px
+    first = np.asarray(images[0])
+    longer = max(first.shape[:2])
+    size = min(probe_size, max_size)
+    full = size >= min(longer, max_size)  # the probe is the full alignment
+    state: dict = {}
+    with warnings.catch_warnings():  # the probe's fallbacks are reported by the full alignment, if any
+        warnings.simplefilter("ignore", AlignmentWarning)
+        probe = estimate_alignment(images, max_size=max_size if full else size, state=state, **kwargs)
+    motion = probe.motion_px
+    test = motion_test(state, probe.working_scale, still_px) if motion > still_px else {
+        "moving": False, "reason": f"still: fitted motion {motion:.2f} px is within the tolerance {still_px:g} px"}
+    report.update({k: v for k, v in test.items() if k in ("reason", "z", "sigma_px", "slice")})
+    if not test["moving"]:
+        return None, motion
+    if full:
+        failed = [(p_["slice"], p_["note"]) for p_ in probe.pairs if p_["note"]]
+        if failed:
+            warnings.warn(_one_line(failed), AlignmentWarning, stacklevel=2)
+        return probe, motion
+    al = estimate_alignment(images, max_size=max_size, **kwargs)
+    return al, al.motion_px

@@ -1,0 +1,248 @@
+"""The dense fill of the unreliable pixels of a depth map from the reliable ones, edge-aware.
+
+A multi-scale push-pull (Gortler, Grzeszczuk, Szeliski & Cohen, "The Lumigraph", SIGGRAPH 1996)
+whose push step is a joint bilateral upsampling guided by an image of the scene (Kopf, Cohen,
+Lischinski & Uyttendaele, "Joint bilateral upsampling", SIGGRAPH 2007): every pixel gets a value
+whenever one pixel is reliable, and across an edge of the guide a pixel takes its value from coarse
+cells that look like it rather than from the other side (:func:`fill_unreliable`); and the median
+filter with symmetric padding of the final depth (:func:`_median`).
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from .._threads import parallel
+
+__all__ = ["FILL_SIGMA_RANGE", "fill_unreliable"]
+
+
+FILL_SIGMA_RANGE = 0.3
+"""Range sigma of the guided fill in :func:`hdrsff.focus.depth.estimate_depth` (fraction of the guide's
+1-99 % range; :func:`fill_unreliable`'s own default is 0.1)."""
+
+
+def _median(img: np.ndarray, size: int) -> np.ndarray:
+    """``size`` x ``size`` median with symmetric padding (MATLAB ``medfilt2`` pads with zeros)."""
+    size = int(size)
+    if size <= 1:
+        return img
+    if size % 2 == 0:
+        size += 1
+    if size <= 5:  # OpenCV's float median (3 and 5 only) on a symmetrically padded copy
+        r = size // 2
+        padded = cv2.copyMakeBorder(np.ascontiguousarray(img, np.float32), r, r, r, r, cv2.BORDER_REFLECT)
+        return np.ascontiguousarray(cv2.medianBlur(padded, size)[r:-r, r:-r])
+    from scipy import ndimage  # wider medians only (not on the default path)
+
+    return ndimage.median_filter(img, size=size, mode="reflect").astype(np.float32)
+
+
+def _pool_sum(a: np.ndarray) -> np.ndarray:
+    """2 x 2 sums over the first two axes (odd sizes padded with zeros)."""
+    h, w = a.shape[:2]
+    if h % 2 or w % 2:
+        a = np.pad(a, ((0, h % 2), (0, w % 2)) + ((0, 0),) * (a.ndim - 2))
+    h2, w2 = a.shape[0] // 2, a.shape[1] // 2
+    return a.reshape((h2, 2, w2, 2) + a.shape[2:]).sum(axis=(1, 3))
+
+
+def _pool_mean(a: np.ndarray) -> np.ndarray:
+    """2 x 2 means over the first two axes (odd sizes padded by replication)."""
+    h, w = a.shape[:2]
+    if h % 2 or w % 2:
+        a = np.pad(a, ((0, h % 2), (0, w % 2)) + ((0, 0),) * (a.ndim - 2), mode="edge")
+    h2, w2 = a.shape[0] // 2, a.shape[1] // 2
+    return a.reshape((h2, 2, w2, 2) + a.shape[2:]).mean(axis=(1, 3), dtype=np.float32)
+
+
+def _tent(d: float) -> np.float32:
+    return np.float32(max(0.0, 1.5 - abs(d)))
+
+
+def _jb_upsample(coarse: np.ndarray, g_fine, g_coarse, shape, floor: np.float32) -> np.ndarray:
+    """Joint bilateral upsampling by 2 (Kopf et al. 2007) of a dense coarse map.
+
+    Every fine pixel combines the 3 x 3 coarse pixels around its parent with tent weights of
+    the distance between centres (radius 1.5 coarse pixels) times the range weight of the guide,
+    ``max(exp(-(g_fine - g_coarse)^2 / 2), floor)`` (guides pre-scaled by the range sigma).
+    """
+    h, w = shape
+    ch, cw = coarse.shape
+    cp = cv2.copyMakeBorder(coarse, 1, 1, 1, 1, cv2.BORDER_REPLICATE)
+    gcp = None
+    if g_coarse is not None:
+        gcp = np.pad(g_coarse, ((1, 1), (1, 1)) + ((0, 0),) * (g_coarse.ndim - 2), mode="edge")
+    out = np.empty((h, w), np.float32)
+
+    def phase(pp):  # the fine pixels of one parity (py, px): disjoint, so the four run on threads
+        py, px = pp
+        ny, nx = (h - py + 1) // 2, (w - px + 1) // 2
+        if ny <= 0 or nx <= 0:
+            return
+        dy = (2 * py - 1) / 4.0  # fine centre relative to its parent's centre, coarse units
+        dx = (2 * px - 1) / 4.0
+        gf = None if g_fine is None else g_fine[py::2, px::2]
+        num = np.zeros((ny, nx), np.float32)
+        den = np.zeros((ny, nx), np.float32)
+        for oy in (-1, 0, 1):
+            wy = _tent(oy - dy)
+            for ox in (-1, 0, 1):
+                ws = wy * _tent(ox - dx)
+                sl = (slice(1 + oy, 1 + oy + ny), slice(1 + ox, 1 + ox + nx))
+                if gcp is not None:
+                    diff = gcp[sl] - gf
+                    dd = diff * diff if diff.ndim == 2 else np.einsum("ijk,ijk->ij", diff, diff)
+                    r = np.exp(np.float32(-0.5) * dd)
+                    np.maximum(r, floor, out=r)
+                    r *= ws
+                else:
+                    r = ws
+                num += r * cp[sl]
+                den += r
+        out[py::2, px::2] = num / den
+
+    phases = [(0, 0), (0, 1), (1, 0), (1, 1)]
+    if h * w >= 1 << 16:
+        parallel(phase, phases)
+    else:  # small levels: not worth the threads
+        for pp in phases:
+            phase(pp)
+    return out
+
+
+def fill_unreliable(
+    depth,
+    reliable,
+    guide=None,
+    *,
+    weights=None,
+    sigma_range: float = 0.1,
+    floor: float = 1e-3,
+    median: int = 0,
+    soft=None,
+    soft_weight: float = 0.1,
+) -> np.ndarray:
+    """Dense depth: unreliable pixels take depth from reliable neighbours, edge-aware.
+
+    A multi-scale push-pull (Gortler et al., "The Lumigraph", SIGGRAPH 1996) whose push step is a
+    joint bilateral upsampling guided by ``guide`` (Kopf et al., SIGGRAPH 2007):
+
+    * pull: ``W_{l+1} = min(1, sum_children W_l)``, ``X_{l+1} = sum W_l X_l / sum W_l`` over 2 x 2
+      children, from the full-resolution confidence ``W_0`` (1 on reliable pixels, or
+      ``weights``; 0 elsewhere) up to a 1 x 1 level; the guide is averaged alongside;
+    * push: from the coarsest level down, ``X_l <- W_l X_l + (1 - W_l) U(X_{l+1})`` where ``U``
+      combines the 3 x 3 coarse neighbours with tent weights and the range weight
+      ``r = max(exp(-(g_l - g_{l+1})^2 / (2 (sigma_range range(g))^2)), floor)``.
+
+    So a hole of any size is filled from the nearest data at the right scale (dense: every
+    pixel gets a value whenever one pixel is reliable), and across a guide edge a pixel takes
+    its value from coarse cells that look like it (high ``r``) rather than from the other side.
+    Reliable pixels keep their depth exactly.  Cost: about 4/3 x 9 bilateral taps per pixel.
+
+    Parameters
+    ----------
+    depth : (H, W) array
+        Depth (any unit); values at unreliable pixels are ignored (NaN allowed there).
+    reliable : (H, W) bool array
+        Pixels whose depth is trusted.
+    guide : (H, W) or (H, W, C) array, optional
+        Edge guide, e.g. the all-in-focus or a grey image.  Without it, the plain push-pull.
+    weights : (H, W) array, optional
+        Confidence of the reliable pixels in ``(0, 1]`` (e.g. a normalised reliability) for the
+        pull; default 1.
+    sigma_range : float
+        Range sigma as a fraction of the guide's 1-99 percentile range.
+    floor : float
+        Smallest range weight (keeps the result defined when no coarse neighbour is similar).
+    median : int
+        Side of a final median filter (0: none).
+    soft : (H, W) bool array, optional
+        Pixels whose depth is a weak estimate (e.g. :func:`hdrsff.focus.gates.halo_repick`'s): they enter the pull
+        *and* the finest push with confidence ``soft_weight`` instead of 0, so they decide a hole
+        that no reliable pixel reaches, while among reliable pixels they are outvoted; their value
+        is blended, not kept.
+    soft_weight : float
+        Confidence of the ``soft`` pixels, in ``(0, 1)``.
+
+    Returns
+    -------
+    float32 (H, W), finite everywhere.  If no pixel is reliable (nor soft), the input (NaN
+    replaced by its finite mean) is returned.
+    """
+    d_in = np.asarray(depth, np.float32)
+    rel = np.asarray(reliable, bool)
+    if rel.shape != d_in.shape or d_in.ndim != 2:
+        raise ValueError(f"depth {d_in.shape} and reliable {rel.shape} must be the same 2-D shape")
+    rel = rel & np.isfinite(d_in)
+    h, w = d_in.shape
+    sft = None
+    if soft is not None:
+        sft = np.asarray(soft, bool)
+        if sft.shape != rel.shape:
+            raise ValueError(f"soft {sft.shape} must have the depth's shape {rel.shape}")
+        sft = sft & ~rel & np.isfinite(d_in)
+        if not sft.any():
+            sft = None
+        elif not rel.any():  # only weak estimates: they are all there is
+            rel, sft = sft, None
+
+    if not rel.any():
+        fin = np.isfinite(d_in)
+        out = np.where(fin, d_in, np.float32(d_in[fin].mean()) if fin.any() else np.float32(0))
+        return _median(out.astype(np.float32), median)
+    known = rel if sft is None else rel | sft
+    d = np.where(known, d_in, np.float32(0)).astype(np.float32)
+    if rel.all():
+        return _median(d, median)
+    c = rel.astype(np.float32)
+    if weights is not None:
+        c *= np.clip(np.asarray(weights, np.float32), 1e-6, 1.0)
+    w0 = rel.astype(np.float32)  # confidence at the finest level of the push
+    if sft is not None:
+        sw0 = np.float32(min(max(float(soft_weight), 1e-6), 1.0))
+        c[sft] = sw0
+        w0[sft] = sw0
+    g = None if guide is None else _scaled_guide(guide, (h, w), sigma_range)
+    x = _push_pull(d, c, w0, g, np.float32(floor))
+    x = np.where(rel, d, x).astype(np.float32)
+    return _median(x, median)
+
+
+def _scaled_guide(guide, shape, sigma_range: float) -> np.ndarray:
+    """The fill's guide in units of its range sigma (``sigma_range`` times the guide's 1-99 percentile
+    range), float32 (H, W) or (H, W, C)."""
+    h, w = shape
+    g = np.asarray(guide, np.float32)
+    if g.shape[:2] != (h, w) or g.ndim not in (2, 3):
+        raise ValueError(f"guide shape {g.shape} does not match depth {(h, w)}")
+    lo, hi = np.percentile(g, [1, 99])
+    sr = float(sigma_range) * max(float(hi - lo), 1e-12)
+    g = (g / np.float32(sr)).astype(np.float32)  # in units of the range sigma
+    if g.ndim == 3 and g.shape[2] == 1:
+        g = g[..., 0]
+    return g
+
+
+def _push_pull(d: np.ndarray, c: np.ndarray, w0: np.ndarray, g, fl: np.float32) -> np.ndarray:
+    """The push-pull of :func:`fill_unreliable`: ``d`` with confidence ``c`` pulled up to a 1 x 1 level
+    (the guide ``g`` averaged alongside), then pushed down by joint bilateral upsampling with range
+    weight floor ``fl``; ``w0`` is the confidence of the finest level of the push."""
+    # pull
+    xs, ws, gs = [d], [c], [g]
+    while max(xs[-1].shape) > 1:
+        wl, xl = ws[-1], xs[-1]
+        sw = _pool_sum(wl)
+        sx = _pool_sum(wl * xl)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            xn = np.where(sw > 0, sx / sw, np.float32(0)).astype(np.float32)
+        xs.append(xn)
+        ws.append(np.minimum(sw, np.float32(1)).astype(np.float32))
+        gs.append(None if g is None else _pool_mean(gs[-1]))
+    # push
+    x = xs[-1]
+    for lev in range(len(xs) - 2, -1, -1):
+        up = _jb_upsample(x, gs[lev], gs[lev + 1], xs[lev].shape, fl)
+        wl = ws[lev] if lev > 0 else w0
+        x = (wl * xs[lev] + (1 - wl) * up).astype(np.float32)
+    return x
