@@ -13,6 +13,9 @@ and ``.venv/bin/python benchmarks/same_outputs.py compare DIR_A DIR_B`` compares
 sums may round otherwise where a reduction's order moves), every other deterministic file byte for byte,
 ``summary.json`` with its timings and the input's path left out (a key that only ``DIR_B`` has is named, not compared).  ``report.html`` holds the timings and is not compared.
 It prints one line per output that differs and exits 1 if any does.
+``.venv/bin/python benchmarks/same_outputs.py time DIR --src-a SRC_A [--src-b SRC_B] [--repeat 5]`` times
+the two versions, alternated as whole processes, on the benchmark stack that ``run`` wrote into
+``DIR/_stacks``, batch and ``--stream``: the median wall time of each and their ratio B / A.
 
 To check a refactor: ``git worktree add /tmp/before HEAD`` before it, then
 ``same_outputs.py run /tmp/out-before --src /tmp/before/src``, ``same_outputs.py run /tmp/out-after``
@@ -121,6 +124,31 @@ def compare(a: Path, b: Path, tol: float) -> int:
     return 1 if bad else 0
 
 
+def timing(out: Path, src_a: Path, src_b: Path, repeat: int) -> None:
+    import statistics
+    import time
+
+    manifest = out / "_stacks" / "bench" / "manifest.csv"
+    if not manifest.exists():
+        raise SystemExit(f"{manifest}: missing; run `same_outputs.py run {out}` first")
+    for src in (src_a, src_b):
+        subprocess.run([sys.executable, "-m", "compileall", "-q", str(src)], check=True, stdout=subprocess.DEVNULL)
+    secs: dict = {}
+    for _ in range(repeat):
+        for mode, extra in (("batch", []), ("stream", ["--stream"])):
+            for label, src in (("A", src_a), ("B", src_b)):
+                env = dict(os.environ, PYTHONPATH=str(src))
+                t0 = time.perf_counter()
+                subprocess.run([sys.executable, "-m", "hdrsff", "reconstruct", str(manifest), "--out",
+                                str(out / f"_time_{label}_{mode}"), "--quiet"] + extra, check=True, env=env)
+                secs.setdefault((mode, label), []).append(time.perf_counter() - t0)
+    print(f"A = {src_a}\nB = {src_b}\n{manifest} (median of {repeat}, alternated)")
+    for mode in ("batch", "stream"):
+        a, b = statistics.median(secs[(mode, "A")]), statistics.median(secs[(mode, "B")])
+        lo_a, lo_b = min(secs[(mode, "A")]), min(secs[(mode, "B")])
+        print(f"{mode:6s}  A {a:6.2f} s   B {b:6.2f} s   B / A {b / a:5.3f}   (fastest: {lo_a:.2f} / {lo_b:.2f} s)")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -131,7 +159,15 @@ def main(argv=None) -> int:
     c.add_argument("a", type=Path)
     c.add_argument("b", type=Path)
     c.add_argument("--tol", type=float, default=1e-4)
+    t = sub.add_parser("time")
+    t.add_argument("out", type=Path)
+    t.add_argument("--src-a", type=Path, required=True)
+    t.add_argument("--src-b", type=Path, default=ROOT / "src")
+    t.add_argument("--repeat", type=int, default=5)
     args = ap.parse_args(argv)
+    if args.cmd == "time":
+        timing(args.out, args.src_a.resolve(), args.src_b.resolve(), args.repeat)
+        return 0
     if args.cmd == "run":
         run(args.out, args.src.resolve())
         return 0

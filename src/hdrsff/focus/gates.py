@@ -320,7 +320,7 @@ class HaloState:
 
     ``statistics(image)`` gives a slice's window mean (over the wider box) and window standard
     deviation; ``fold(mean, sd, at_peak)`` adds them (``at_peak``: the pixels whose peak is now
-    this slice, e.g. :meth:`hdrsff.stream.StreamingDepth.push`'s mask); ``result()`` is the test.
+    this slice, e.g. :meth:`hdrsff.focus.running.StreamingDepth.push`'s mask); ``result()`` is the test.
     """
 
     def __init__(self, window: int = 9, *, drift: float = HALO_DRIFT, contrast: float = HALO_CONTRAST,
