@@ -20,7 +20,8 @@ from pathlib import Path
 
 import pytest
 
-PACKAGES = ["hdrsff", "hdrsff.io", "hdrsff.align", "hdrsff.focus", "hdrsff.tonemap", "hdrsff.simulate"]
+PACKAGES = ["hdrsff", "hdrsff.io", "hdrsff.align", "hdrsff.focus", "hdrsff.tonemap", "hdrsff.simulate",
+            "hdrsff.response", "hdrsff.experiments"]
 """Packages whose directory must have an acyclic intra-package import graph."""
 
 INIT = "__init__"

@@ -210,7 +210,7 @@ def test_select_samples_prefers_smooth_pixels_and_respects_mask():
 def test_select_samples_sub_grid(monkeypatch):
     """With more pixels than MAX_CANDIDATES, the candidates are the usable pixels of a regular
     sub-grid (offset stride // 2), masks eroded by the window still apply."""
-    from hdrsff import response as R
+    from hdrsff.response import sampling as R  # select_samples reads MAX_CANDIDATES there
 
     times = bracket_times(5, 2.0)
     sl = make_scene(n_slices=2, seed=3)

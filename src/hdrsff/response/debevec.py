@@ -1,0 +1,92 @@
+"""Debevec & Malik's calibration: :func:`calibrate_debevec`.
+
+Debevec & Malik 1997 (SIGGRAPH), "Recovering high dynamic range radiance maps from photographs":
+sparse weighted least squares on ``g(Z_ij) = ln E_i + ln t_ij`` with a second-difference smoothness
+prior (spec 1.1, recommendations 1.8), on pixels chosen by :func:`hdrsff.response.sampling.select_samples`.
+The per-channel solve is :func:`hdrsff.response.gsolve._gsolve`, or with ``model="slope"`` the log-slope
+model of :mod:`hdrsff.response.logslope`.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .curve import Response, enforce_monotone
+from .gsolve import _gsolve
+from .logslope import _gsolve_slope
+from .sampling import _as_stacks, select_samples
+
+DEFAULT_SMOOTHNESS = 10.0
+DEFAULT_DEBEVEC_SAMPLES = 2000
+
+
+def _log_t_full(log_t, n, p):
+    log_t = np.asarray(log_t, dtype=np.float64)
+    return np.broadcast_to(log_t, (n, p)) if log_t.ndim == 1 else log_t
+
+
+def calibrate_debevec(stacks, exposures_s, *, smoothness=None, n_samples=None, seed=0, mask=None,
+                      model="debevec") -> Response:
+    """Recover the inverse response with Debevec & Malik's least squares (spec 1.1, 1.8).
+
+    Minimises, per channel,
+
+        sum_ij [w(Z_ij) (g(Z_ij) - ln E_i - ln t_ij)]^2 + lam^2 sum_{z=1}^{254} [w(z) g''(z)]^2
+
+    with the hat weight ``w`` (zero at 0 and 255), ``g''(z) = g(z-1) - 2 g(z) + g(z+1)`` and ``g(128) = 0``.
+    The system (one row per sample and exposure, 254 smoothness rows, 256 + N unknowns) is solved in
+    float64 through its normal equations, the diagonal ``ln E`` block eliminated exactly (a dense
+    256 x 256 solve; the former sparse LU, ``scipy.sparse.linalg.spsolve``, agrees to 1e-9).
+
+    Parameters
+    ----------
+    stacks : list of ndarray
+        One bracket per focal slice, (Q,H,W) or (Q,H,W,3) uint8.
+    exposures_s : array_like
+        (Q,) exposure times in seconds, or (S,Q) per slice.
+    smoothness : float, optional
+        ``lambda`` per data row (default 10).  **Rule:** the smoothness rows are weighted
+        ``lam = smoothness * sqrt(n_rows / 254)``, with ``n_rows`` the number of data rows of non-zero
+        weight, so the balance between data and prior does not change with the number of samples or
+        exposures (the cause of OpenCV issue #26613; spec 1.7).  For OpenCV's defaults (70 samples,
+        5 exposures) its ``lambda = 10`` corresponds to ``smoothness`` of about 8.5.
+    n_samples : int, optional
+        Pixels used (default 2000), chosen by :func:`select_samples`.
+    seed : int
+        Seed of the sample choice.
+    mask : (H,W) bool or list of them, optional
+        False on pixels that must not be sampled.
+    model : {"debevec", "slope"}
+        ``"debevec"`` (default): the system above.  ``"slope"``: :func:`_gsolve_slope`, the curve
+        parametrised by its log slope ``h = dz/d ln X`` (a P-spline whose penalty leaves gamma curves
+        with a black level and logistic-in-log S-curves unpenalised), fitted to values >=
+        :data:`~hdrsff.response.logslope.SLOPE_FLOOR`; more accurate on such cameras, less on a sharp
+        knee (docs/response.md).
+
+    Returns
+    -------
+    Response
+        ``method="debevec"``; ``g(128) = 0`` per channel; made strictly increasing.
+
+    Notes
+    -----
+    Deviations from OpenCV ``CalibrateDebevec``: float64 (not float32) and a sparse solve instead of a
+    dense SVD; zero end weights; smoothness scaled with the number of data rows; low-variance samples
+    stratified over the radiance range instead of a fixed grid; samples that are clipped in all but one
+    exposure are dropped.
+    """
+    st, times = _as_stacks(stacks, exposures_s)
+    lam = DEFAULT_SMOOTHNESS if smoothness is None else float(smoothness)
+    if lam <= 0:
+        raise ValueError("smoothness must be > 0")
+    n = DEFAULT_DEBEVEC_SAMPLES if n_samples is None else int(n_samples)
+    z, log_t = select_samples(st, times, n, seed, mask=mask)
+    if z.shape[0] == 0:
+        raise ValueError("no usable sample: every pixel is clipped in all but one exposure")
+    z = z[..., None] if z.ndim == 2 else z
+    lt = _log_t_full(log_t, z.shape[0], z.shape[1])
+    if model not in ("debevec", "slope"):
+        raise ValueError(f"unknown model {model!r}; choose 'debevec' or 'slope'")
+    solve = {"debevec": lambda zc: _gsolve(zc, lt, lam),
+             "slope": lambda zc: _gsolve_slope(zc, lt, lam)}[model]
+    g = np.stack([solve(z[..., c]) for c in range(z.shape[-1])], axis=1)
+    return Response(enforce_monotone(g), method="debevec")
