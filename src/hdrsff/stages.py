@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from . import io as hio
-from ._threads import pmap, workers
+from ._threads import parallel, pmap, workers
 from .errors import HdrsffError
 from .runner import Stage
 
@@ -133,23 +133,27 @@ def check_memory(stack: "hio.Stack") -> None:
 
 
 def focus_volume_of(grey: np.ndarray, name: str, window: int, aggregation: str = "edge") -> np.ndarray:
-    """The focus volume the pipeline uses: edge-aware aggregation by default, or the operator's box.
+    """The focus volume the pipeline uses: every slice's :func:`hdrsff.focus.aggregate.focus_map`
+    (edge-aware aggregation by default, or the operator's box), the map the stream measures too.
 
-    ``"edge"`` (:func:`hdrsff.focus.aggregate.edge_aware_volume`) replaces the operator's W x W box by
-    adaptive support weights from each slice's own intensities, so a window that straddles a
-    height step does not mix the two sides' focus curves; ``"box"`` is the operator as defined
-    (Pertuz).  Stack operators (LAP3, GRA3) always use their own definition.
+    ``"edge"`` replaces the operator's W x W box by adaptive support weights from each slice's own
+    intensities, so a window that straddles a height step does not mix the two sides' focus curves;
+    ``"box"`` is the operator as defined (Pertuz).  Stack operators (LAP3, GRA3) always use their own
+    definition, on the whole stack.
     """
-    from .focus import get_operator
+    from .focus import focus_volume, get_operator
+    from .focus.aggregate import focus_map
 
     op = get_operator(name)
-    if op.kind == "stack" or aggregation == "box":
-        from .focus import focus_volume
-
+    if op.kind == "stack":
         return focus_volume(grey, op.name, window)
-    from .focus.aggregate import edge_aware_volume
+    out = np.empty(np.shape(grey), np.float32)
 
-    return edge_aware_volume(grey, op.name, window)
+    def one(k):
+        out[k] = focus_map(grey[k], op.name, window, aggregation)
+
+    parallel(one, range(out.shape[0]))
+    return out
 
 
 class _WholeStack(Stage):

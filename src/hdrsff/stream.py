@@ -441,21 +441,14 @@ class FocusMap(Stage):
 
     def push(self, work, item):
         from .align import warp_slice
-        from .focus import focus_volume
-        from .focus.aggregate import EDGE_SIGMA_RANGE, POINT_OPERATORS, aggregate_slice
+        from .focus.aggregate import focus_map
 
         o = work.options
         op = o.operator()
         keep = o.stream_depth == "batch"
         k, sl, m_k, info, display, focus_img = item
         with work.timer("focus"):
-            if o.aggregation == "box":  # the operator as defined, in its window (the pipeline's aggregation="box")
-                f = focus_volume(focus_img[None], op.name, o.window)[0]
-            else:
-                pw = 1 if op.name in POINT_OPERATORS else 3
-                f = focus_volume(focus_img[None], op.name, pw)[0]
-                r = o.window // 2
-                f = aggregate_slice(f, focus_img, r, -0.5 / EDGE_SIGMA_RANGE ** 2) if r > 0 else f
+            f = focus_map(focus_img, op.name, o.window, o.aggregation)  # the batch's map of this slice
             # the halo test's window statistics, own grid (stream_depth="batch": the batch estimator's)
             hm, hs = (None, None) if keep else work.halo_state.statistics(focus_img)
         if o.align and k > 0 and not _identity(m_k):

@@ -15,7 +15,8 @@ import numpy as np
 from .._threads import parallel
 from .zaxis import _check_volume
 
-__all__ = ["EDGE_SIGMA_RANGE", "POINT_OPERATORS", "aggregate_focus", "aggregate_slice", "edge_aware_volume"]
+__all__ = ["EDGE_SIGMA_RANGE", "POINT_OPERATORS", "aggregate_focus", "aggregate_slice", "edge_aware_volume",
+           "focus_map", "AGGREGATIONS"]
 
 
 EDGE_SIGMA_RANGE = 0.1
@@ -188,3 +189,32 @@ def edge_aware_volume(images, operator: str = "SML", window: int = 9, *, sigma_r
         point_window = 1 if get_operator(operator).name in POINT_OPERATORS else 3
     f = focus_volume(g, operator, int(point_window))
     return aggregate_focus(f, g, window, sigma_range=sigma_range, out=f)  # f is ours: aggregated in place
+
+
+AGGREGATIONS = ("edge", "box")
+"""How :func:`focus_map` aggregates a measure over its window: edge-aware, or the operator's own box."""
+
+
+def focus_map(image, operator: str = "SML", window: int = 9, aggregation: str = "edge") -> np.ndarray:
+    """The focus map of one slice as the reconstruction measures it, batch and stream alike.
+
+    ``aggregation="edge"``: the operator's point measure (:data:`POINT_OPERATORS`: its own stencil;
+    the others: a 3 x 3 box) aggregated over ``window`` x ``window`` with the slice's own adaptive
+    support weights (:func:`aggregate_slice`, range sigma :data:`EDGE_SIGMA_RANGE`), the slice of
+    :func:`edge_aware_volume`; ``"box"``: the operator as defined, in its ``window`` box
+    (:func:`hdrsff.focus.focus_measure`).  ``image``: (H, W) float focus image.  Stack operators
+    (LAP3, GRA3) need the neighbouring slices and have no map of one slice.  Returns float32 (H, W).
+    """
+    from .registry import get
+
+    op = get(operator)
+    if op.kind == "stack":
+        raise ValueError(f"{op.name} is a stack operator (it needs the neighbouring slices)")
+    if aggregation not in AGGREGATIONS:
+        raise ValueError(f"aggregation must be one of {', '.join(AGGREGATIONS)}, not {aggregation!r}")
+    g = np.ascontiguousarray(image, dtype=np.float32)
+    if aggregation == "box":
+        return np.asarray(op.func(g, int(window)), dtype=np.float32)
+    f = np.asarray(op.func(g, 1 if op.name in POINT_OPERATORS else 3), dtype=np.float32)
+    r = int(window) // 2
+    return aggregate_slice(f, g, r, -0.5 / float(EDGE_SIGMA_RANGE) ** 2) if r > 0 else f
