@@ -8,7 +8,8 @@ takes 3.5 s to record it) is simulated (the metal screw) and written as PNG file
 manifest. Both pipelines then run as whole processes, alternated ``--repeat`` times, on the
 same files:
 
-* ``hdrsff reconstruct MANIFEST --out DIR`` at defaults (every output written), and with ``--stream``;
+* ``hdrsff reconstruct MANIFEST --out DIR`` at defaults (every output written), with ``--stream``
+  and with ``--fast`` (the fast preset: depth, reliability, mask, all-in-focus image, summary);
 * the OpenCV-only peer: decode, ``CalibrateDebevec`` on the middle slice's bracket,
   ``MergeDebevec`` per slice, log, modified Laplacian in a 9 x 9 box, argmax.
 
@@ -151,9 +152,10 @@ def main():
     bytecompile()  # hdrsff timed as installed: its modules' bytecode written (benchmarks/_bytecode.py)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        runs = [bench(1024, 768, 14, args.repeat, tmp, "70-frame", args.variant)]
+        variants = ["--fast"] + [v for v in args.variant if v != "--fast"]  # the fast preset, always
+        runs = [bench(1024, 768, 14, args.repeat, tmp, "70-frame", variants)]
         if args.big:
-            runs.append(bench(1632, 1224, 30, max(1, args.repeat - 1), tmp, "2MP-30-slice", args.variant))
+            runs.append(bench(1632, 1224, 30, max(1, args.repeat - 1), tmp, "2MP-30-slice", variants))
             (t1, n1), (t2, n2) = runs
             print(f"\ntime per megavoxel: {1e6 * t1 / n1:.3f} s vs {1e6 * t2 / n2:.3f} s "
                   f"(x{n2 / n1:.1f} voxels took x{t2 / t1:.1f} time)")

@@ -58,6 +58,7 @@ def reconstruct(
     x3p: bool = typer.Option(False, "--x3p", help="Also write surface.x3p (ISO 5436-2) for metrology software."),
     no_report: bool = typer.Option(False, "--no-report", help="Do not write report.html."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+    fast: bool = typer.Option(False, "--fast", help="The fastest reconstruction that is still more accurate than the OpenCV pipeline: streamed, focus on the log of the merged luminance in the operator's box, the three-point running peak, no registration, segmentation, mesh or report (docs/performance.md)."),
     follow: bool = typer.Option(False, "--follow", help="Process the slices as they are written (a growing manifest, or a folder with --z-step) and finish when --slices have arrived or nothing new came for --follow-timeout s. Implies --stream."),
     stream: bool = typer.Option(False, "--stream", help="Streaming reconstruction: every slice processed once as it is read, memory independent of the number of slices (no segmentation; see --stream-depth). It takes --aggregation, --interp, --median, --threshold-db and --response-method, and refuses the options it does not have (--method quadtree, --tonemap other than local, --grabcut, --align-still-px, --save-radiance, --save-tonemapped)."),
     stream_depth: str = typer.Option("running", "--stream-depth", help="--stream/--follow: running (per-pixel running state, memory independent of the number of slices: the batch's adaptive peak fit, reliability and bimodality test on 5 neighbours kept on each side) | fast (the running state with the three-point fit and the peak-to-mean reliability: least work, less accurate) | batch (the focus maps kept, then the batch depth estimator and segmentation: about the defaults' accuracy, ~1 s more after the last slice, memory growing with the slices)."),
@@ -82,7 +83,9 @@ def reconstruct(
         raise HdrsffError(f"--slices must be at least {MIN_SLICES} (shape from focus needs {MIN_SLICES}), got {slices}")
     if not 0 < follow_timeout < float("inf"):
         raise HdrsffError(f"--follow-timeout must be a positive number of seconds, got {follow_timeout}")
-    streaming = follow or stream
+    streaming = follow or stream or fast
+    if fast:  # what the fast preset does not write
+        no_mesh = no_report = True
     opts = ReconstructOptions(
         focus=focus, window=window, method=method, aggregation=aggregation, interpolation=interpolation,
         median=median, threshold_db=threshold_db, z_step=z_step, pattern=glob,
@@ -91,6 +94,8 @@ def reconstruct(
         keep_radiance=save_radiance, stream_depth=stream_depth,
         **({} if align_still_px is None else {"align_still_px": align_still_px or None}),
     )
+    if fast:
+        opts = opts.fast_preset()
     if streaming:
         opts.stream_refusals(save_radiance=save_radiance, save_tonemapped=save_tonemapped,
                              align_still_px_given=align_still_px is not None)
@@ -141,13 +146,13 @@ def reconstruct(
 
 
 def _preload(*, report: bool, mesh: bool) -> None:
-    """Import the output libraries (matplotlib, whose colour maps and tick locator the report uses;
-    trimesh for STL/OBJ) in a background thread while the stack is processed: their imports take
+    """Import the output libraries (tifffile for depth.tiff; matplotlib, whose colour maps and tick
+    locator the report uses; trimesh for STL/OBJ) in a background thread while the stack is processed: their imports take
     ~0.2-0.6 s each and the compute stages spend most of their time in NumPy / OpenCV code that
     releases the GIL.  (plotly.js is read from the plotly package's files: no import.)"""
     import threading
 
-    mods = (["matplotlib"] if report else []) + (["trimesh"] if mesh else [])
+    mods = ["tifffile"] + (["matplotlib"] if report else []) + (["trimesh"] if mesh else [])
     if not mods:
         return
 

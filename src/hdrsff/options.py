@@ -75,6 +75,8 @@ class ReconstructOptions:
 
     * ``stream_depth``: the depth estimator of :func:`hdrsff.stream.reconstruct_stream`
       (``"running"``, ``"fast"``, ``"batch"``).
+    * ``fast``: the fast preset (:meth:`fast_preset`, ``--fast``): the streaming reconstruction with
+      the least work per slice that is still more accurate than the OpenCV pipeline.
     """
 
     focus: str = "SML"
@@ -97,6 +99,14 @@ class ReconstructOptions:
     response_method: str = "debevec"
     keep_radiance: bool = True
     stream_depth: str = "running"
+    fast: bool = False
+
+    def fast_preset(self) -> "ReconstructOptions":
+        """The options of ``--fast``: the streaming reconstruction (:func:`hdrsff.stream.reconstruct_stream`)
+        with the three-point running peak (``stream_depth="fast"``), the operator's own box
+        (``aggregation="box"``), focus measured on the log of the merged luminance instead of FS-LTMO,
+        no halo test, no registration and no segmentation.  Measured in docs/performance.md."""
+        return self.replace(fast=True, stream_depth="fast", aggregation="box", align=False, segment=False)
 
     @classmethod
     def of(cls, options: "ReconstructOptions | None" = None, **overrides) -> "ReconstructOptions":

@@ -13,7 +13,7 @@ run the first stages alone.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
@@ -24,6 +24,7 @@ from . import io as hio
 from .focus.depth import DepthResult
 from .options import AGGREGATIONS, ALIGN_STILL_PX, INTERPOLATIONS, METHODS, ReconstructOptions
 from .outputs import MESH_FACES, _rounded, write_outputs
+from .result import Reconstruction, _specimen_stats  # noqa: F401 - importable from here
 from .runner import Timer as _Timer, Work, run
 from .stages import (CALIBRATION_SLICES, Calibrate, EstimateDepth, Fuse, HdrStage, Load, MeasureFocus, Merge,
                      Register, Segment, ToneMap, batch_memory_bytes, calibration_slices as _calibration_slices,
@@ -47,7 +48,10 @@ def reconstruct(source, options: ReconstructOptions | None = None, *,
     the defaults); ``overrides``: any of its fields by name (``reconstruct(path, focus="TENG")``).
     ``progress(stage, done, total)`` is called as slices are processed.
     """
-    opts = ReconstructOptions.of(options, **overrides).checked_batch()
+    opts = ReconstructOptions.of(options, **overrides)
+    if opts.fast:  # the fast preset is the streaming reconstruction of the loaded stack
+        return _fast(source, opts.fast_preset(), progress)
+    opts.checked_batch()
     work = run([
         Load(source),                       # the stack, the memory check, a saved response
         Calibrate(),                        # 8-bit brackets: the camera response
@@ -60,6 +64,18 @@ def reconstruct(source, options: ReconstructOptions | None = None, *,
         Fuse(),                             # the all-in-focus image
     ], Work(opts, progress))
     return _reconstruction(work)
+
+
+def _fast(source, opts: ReconstructOptions, progress) -> "Reconstruction":
+    """:func:`reconstruct` with ``fast=True``: :func:`hdrsff.stream.reconstruct_stream` over the stack's slices."""
+    from .stages import open_stack
+    from .stream import reconstruct_stream, stack_slices
+
+    opts.checked_stream()
+    stack = open_stack(source, opts)
+    rec = reconstruct_stream(stack_slices(stack), opts, progress=progress, source=stack.source)
+    rec.stack.pixel_size_um, rec.stack.pixel_size_from = stack.pixel_size_um, stack.pixel_size_from
+    return rec
 
 
 def _reconstruction(work: Work) -> "Reconstruction":
@@ -106,52 +122,6 @@ def hdr_stage(stack, *, response=None, tonemap: str = DEFAULT_TONEMAP, response_
     no registration): :class:`HdrStage`."""
     opts = ReconstructOptions(tonemap=tonemap, response=response, response_method=response_method, align=False)
     return run([Load(stack), Calibrate(), Merge(), ToneMap()], Work(opts.checked(), progress)).hdr
-
-
-@dataclass
-class Reconstruction:
-    """Everything :func:`reconstruct` produced (arrays on the reference slice's pixel grid)."""
-
-    depth: np.ndarray  # float32 (H, W), micrometres
-    reliability: np.ndarray  # float32 (H, W), dB
-    mask: np.ndarray  # bool (H, W), specimen
-    all_in_focus: np.ndarray  # float32 (H, W[, 3]) in [0, 1]
-    result: DepthResult
-    stack: "hio.Stack"
-    params: dict
-    timings: dict = field(default_factory=dict)
-    hdr: HdrStage | None = None  # when aligned: display registered, radiance/saturated on each slice's own grid
-    alignment: object | None = None  # hdrsff.align.Alignment when the slices were aligned
-    options: ReconstructOptions | None = None  # what it was asked for
-
-    def summary(self, timings: dict | None = None) -> dict:
-        """The content of summary.json; ``timings``: the seconds per stage to report (default
-        :attr:`timings`)."""
-        d = self.depth
-        return {
-            "hdrsff_version": __version__,
-            "input": self.stack.summary(),
-            "parameters": self.params,
-            "timings_s": _rounded(self.timings if timings is None else timings),
-            "result": {
-                "depth_um": {"min": float(d.min()), "max": float(d.max()), "mean": float(d.mean())},
-                "reliable_fraction": float(self.result.reliable.mean()),
-                "reliability_db_median": float(np.median(self.reliability)),
-                "mask_fraction": float(self.mask.mean()),
-                "specimen": _specimen_stats(self.mask, d),
-                "reference_slice": int(self.stack.reference_index),
-            },
-            "alignment": None if self.alignment is None else self.alignment.to_json(),
-            **({} if self.options is None else {"options": self.options.to_json()}),
-        }
-
-
-
-
-def _specimen_stats(mask, depth) -> dict:
-    from .segment import mask_statistics
-
-    return {k: (float(v) if isinstance(v, (float, np.floating)) else v) for k, v in mask_statistics(mask, depth).items()}
 
 
 @dataclass

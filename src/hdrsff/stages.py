@@ -176,19 +176,24 @@ class Load(_WholeStack):
 
         o = work.options
         with work.timer("load"):
-            if isinstance(self.source, hio.Stack):
-                stack = self.source
-            else:
-                kw = {"pattern": o.pattern} if o.pattern else {}
-                if o.bracket != 1:
-                    kw["bracket"] = None if o.bracket is None else int(o.bracket)
-                stack = hio.load_stack(self.source, z_step=o.z_step, **kw)
+            stack = open_stack(self.source, o)
         check_memory(stack)
         work.stack = stack
         work.response = Response.from_csv(o.response) if isinstance(o.response, (str, Path)) else o.response
         work.exposures = [[f.exposure_s for f in sl.frames] for sl in stack.slices]
         work.alignment, work.motion, work.hdr, work.colour = None, {}, None, None
         return []
+
+
+def open_stack(source, o) -> "hio.Stack":
+    """The :class:`hdrsff.io.Stack` that ``source`` names, read with the options' ``z_step``,
+    ``pattern`` and ``bracket`` (a ``Stack`` is returned as it is)."""
+    if isinstance(source, hio.Stack):
+        return source
+    kw = {"pattern": o.pattern} if o.pattern else {}
+    if o.bracket != 1:
+        kw["bracket"] = None if o.bracket is None else int(o.bracket)
+    return hio.load_stack(source, z_step=o.z_step, **kw)
 
 
 class Calibrate(_WholeStack):

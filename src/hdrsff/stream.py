@@ -368,9 +368,12 @@ class ChainRegister(Stage):
         self.registrar = None
 
     def push(self, work, item):
+        o = work.options
+        if not o.align:  # nothing to register (and the alignment package not imported)
+            k, sl, rad, plain = item
+            return [(k, sl, rad, plain, self.prev_map.copy(), None)]
         from .align import PairRegistrar
 
-        o = work.options
         if self.registrar is None:
             # registration at <= 256 px: 3-4x cheaper than the batch's 512 px for the same depth
             # (drifting screw, 512 x 384, drift 10 px + 0.25 %/slice: depth RMSE 0.358 vs 0.366 z-steps
@@ -393,8 +396,9 @@ class ChainRegister(Stage):
 class ToneMapSlice(Stage):
     """The streaming FS-LTMO (:class:`hdrsff.tonemap.local.StreamingLocal`): the stack statistics
     from a first look at the first slice, refined as slices arrive, the base smoothed along z over a
-    short look-ahead; it gives each slice's display and log-encoded focus images.  Single frames
-    pass untouched."""
+    short look-ahead; it gives each slice's display and log-encoded focus images (the fast preset:
+    the log of the luminance, :class:`hdrsff.tonemap.local.StreamingLog`).  Single frames pass
+    untouched."""
 
     name = "tonemap"
 
@@ -403,14 +407,16 @@ class ToneMapSlice(Stage):
         self.meta: dict = {}
 
     def push(self, work, item):
-        from .tonemap.local import StreamingLocal
+        from .tonemap.local import StreamingLocal, StreamingLog
 
         k, sl, rad, plain, m_k, info = item
         self.meta[k] = (sl, m_k, info)
         if plain is not None:
             return [(k, *self.meta.pop(k), *plain)]
         with work.timer("tonemap"):
-            if self.tm is None:
+            if self.tm is None and work.options.fast:  # the fast preset: the log of the luminance
+                self.tm = StreamingLog()
+            elif self.tm is None:
                 # stream_depth="batch": one mapping for the whole stack (the first look's statistics, not
                 # refined as slices arrive): the batch estimator's halo test compares the focus images'
                 # window means across z, which a mapping that changes from slice to slice shifts (screw,
@@ -440,7 +446,6 @@ class FocusMap(Stage):
         self.threads = workers()
 
     def push(self, work, item):
-        from .align import warp_slice
         from .focus.aggregate import focus_map
 
         o = work.options
@@ -449,9 +454,12 @@ class FocusMap(Stage):
         k, sl, m_k, info, display, focus_img = item
         with work.timer("focus"):
             f = focus_map(focus_img, op.name, o.window, o.aggregation)  # the batch's map of this slice
-            # the halo test's window statistics, own grid (stream_depth="batch": the batch estimator's)
-            hm, hs = (None, None) if keep else work.halo_state.statistics(focus_img)
+            # the halo test's window statistics, own grid (stream_depth="batch": the batch estimator's;
+            # the fast preset has no halo test)
+            hm, hs = (None, None) if keep or o.fast else work.halo_state.statistics(focus_img)
         if o.align and k > 0 and not _identity(m_k):
+            from .align import warp_slice
+
             with work.timer("align"):
                 shp = work.geom["shape"]
                 f = warp_slice(f, m_k, shp, interpolation=cv2.INTER_LINEAR, clip=False)
@@ -552,7 +560,7 @@ class StreamDepth(Stage):
                 fit = state.result_adaptive(o.interpolation, o.window)
                 sub, rel, idx, valid, work.fit_sigma = fit.subslice, fit.reliability, fit.index, fit.valid, fit.sigma
             else:
-                sub, rel, idx = state.result("gauss" if keep else o.interpolation)
+                sub, rel, idx = state.result("gauss" if keep else o.interpolation, equalise=not o.fast)
             # all-in-focus: the display at the peak, blended with its neighbour towards the sub-slice peak
             t = (sub - idx.astype(np.float32))[..., None]
             b, bf, af = work.disp_best, work.disp_before, work.disp_after
@@ -577,10 +585,10 @@ class StreamDepth(Stage):
                 else:
                     thr = _PEAK_RATIO_DB if o.threshold_db is None else float(o.threshold_db)
                     reliable = rel >= np.float32(thr)
-                if n >= 3:  # peaks that are a brighter neighbour's defocused edge (hdrsff.focus.gates.halo)
+                if n >= 3 and not o.fast:  # peaks that are a brighter neighbour's defocused edge (gates.halo)
                     reliable &= ~work.halo_state.result()
                 depth0 = index_to_z(sub, z)  # the fractional index runs along the arrival order
-                depth0 = fill_unreliable(depth0, reliable, guide, median=int(o.median),
+                depth0 = fill_unreliable(depth0, reliable, None if o.fast else guide, median=int(o.median),
                                          **({"sigma_range": FILL_SIGMA_RANGE} if work.adaptive else {}))
                 work.threshold = thr
         work.depth0, work.rel, work.reliable, work.sub, work.idx = depth0, rel, reliable, sub, idx
@@ -597,7 +605,6 @@ class OntoReference(Stage):
     whole_stack = True
 
     def finish(self, work):
-        from .align import Alignment, coverage_mask, unwarp_slice
         from .focus.depth import DepthResult
 
         o, geom = work.options, work.geom
@@ -606,6 +613,8 @@ class OntoReference(Stage):
         ref = P // 2
         mats = np.stack(work.maps)
         moved = o.align and not all(_identity(m) for m in mats)  # a still stack is not resampled
+        if moved:
+            from .align import Alignment, coverage_mask, unwarp_slice
         to_ref = np.linalg.inv(np.vstack([mats[ref], [0, 0, 1]]))
         ref_maps = np.stack([(np.vstack([m, [0, 0, 1]]) @ to_ref)[:2] for m in mats])  # ref grid -> slice k
         batch = work.batch
@@ -645,7 +654,7 @@ class OntoReference(Stage):
 
 def _stream_reconstruction(work):
     """The :class:`hdrsff.pipeline.Reconstruction` of a streaming run, with the parameters it used."""
-    from .pipeline import Reconstruction
+    from .result import Reconstruction
 
     o, geom, result, batch = work.options, work.geom, work.result, work.batch
     P = len(work.arrived)
@@ -670,7 +679,7 @@ def _stream_reconstruction(work):
         "align_model": o.align_model if work.alignment is not None else None,
         "align_reason": work.registrar.reason if o.align and P > 1 else None,
         "hdr": any(len(a.frames) > 1 for a in work.arrived),
-        "tonemap": "local (streaming)", "reference_slice": int(P // 2),
+        "tonemap": "log (fast)" if o.fast else "local (streaming)", "reference_slice": int(P // 2), "fast": o.fast,
     }
     return Reconstruction(depth=result.depth, reliability=result.reliability, mask=work.mask,
                           all_in_focus=work.all_in_focus, result=result, stack=st, params=params,

@@ -62,8 +62,9 @@ class StreamingDepth:
             self.before = np.full((self.keep,) + f.shape, np.nan, np.float32)  # before[j - 1] = F(k - j)
             self.after = np.full((self.keep,) + f.shape, np.nan, np.float32)  # after[j - 1] = F(k + j)
             self.total = f.astype(np.float64)
-            self.total_abs = np.abs(f).astype(np.float64)
-            self.low = f.copy()  # the curve's minimum: the floor of the windowed bimodality test
+            if self.keep >= AUTO_HMAX:  # what only result_adaptive reads
+                self.total_abs = np.abs(f).astype(np.float64)
+                self.low = f.copy()  # the curve's minimum: the floor of the windowed bimodality test
             self.last = f.copy()
             self.ring = [self.last]
             self.n = 1
@@ -87,10 +88,11 @@ class StreamingDepth:
                 self.before[j - 1].reshape(-1)[at] = self.ring[-j].reshape(-1)[at]
             self.after.reshape(self.keep, -1)[:, at] = np.float32(np.nan)
         np.copyto(self.best, f, where=new)
-        self.index[new] = k
+        np.copyto(self.index, np.int32(k), where=new)
         self.total += f
-        self.total_abs += np.abs(f)
-        np.minimum(self.low, f, out=self.low)
+        if self.total_abs is not None:
+            self.total_abs += np.abs(f)
+            np.minimum(self.low, f, out=self.low)
         self.last = f
         self.ring.append(f)
         if len(self.ring) > self.keep:
@@ -102,13 +104,14 @@ class StreamingDepth:
         """``F(k + o)`` per pixel (``k`` its maximum), ``|o| <= keep``; NaN outside the stack."""
         return self.best if o == 0 else (self.before[-o - 1] if o < 0 else self.after[o - 1])
 
-    def result(self, interpolation: str = "gauss"):
+    def result(self, interpolation: str = "gauss", *, equalise: bool = True):
         """``(subslice, reliability_db, index)`` after the last slice (float32, float32, int32).
 
         ``interpolation``: ``"gauss"`` (the three-point Gaussian fit, the parabola through
         ``ln F``), ``"parabola"`` (the three-point parabola through ``F``, as
         :func:`hdrsff.focus.peak.interpolate_peak`'s ``"parabola"`` with ``support=1``) or
-        ``"none"`` (the slice of the maximum).
+        ``"none"`` (the slice of the maximum).  ``equalise``: the equalisation of the fitted
+        offsets of the batch fit (:func:`hdrsff.focus.peak.equalise_offsets`, ``"gauss"`` only).
         """
         from ..options import INTERPOLATIONS
 
@@ -145,7 +148,7 @@ class StreamingDepth:
             sub = np.where(ok, sub, idx.astype(np.float32)).astype(np.float32)
             from . import peak as _peak
 
-            if interpolation == "gauss" and _peak.EQUALISE and _peak.even_slices(pos):
+            if equalise and interpolation == "gauss" and _peak.EQUALISE and _peak.even_slices(pos):
                 sub, _ = _peak.equalise_offsets(sub, ok, p)  # as the batch fit (hdrsff.focus.peak)
         mean = (self.total / p).astype(np.float32)
         with np.errstate(divide="ignore", invalid="ignore"):

@@ -122,7 +122,7 @@ def _pack(zs, ts, shared):
 
 
 
-MAX_CANDIDATES = 300_000
+MAX_CANDIDATES = 65_536
 """:func:`select_samples` ranks at most about this many candidate pixels (a regular sub-grid beyond)."""
 
 

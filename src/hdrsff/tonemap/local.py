@@ -682,3 +682,54 @@ class StreamingLocal:
             out.append(self._emit(self._next, last))
             self._next += 1
         return out
+
+
+class StreamingLog:
+    """The fast preset's tone mapping of slices that arrive one at a time: the log of the merged
+    luminance, no local decomposition.
+
+    White ``Y_w`` is the 99.9th luminance percentile of the first slice pushed (on a grid
+    subsampled to at most ~65 000 samples), then fixed for the stack.  Each slice gives
+
+    * its focus image ``V = max(1 + log10(Y / Y_w) / D, 0)`` (``D = decades``): the encoding of
+      :func:`sff_stack` without FS-LTMO's base compression, unclipped above white, so that a focus
+      measure responds to the same relative texture alike in shadows and highlights;
+    * its display image ``clip(C / Y_w, 0, 1) ** (1 / display_gamma)`` per channel.
+
+    Why: FS-LTMO's guided filter and z-smoothed base are most of a streamed slice's work.  On the
+    focus images the decomposition mostly matters where a window holds both a shadow and a
+    highlight; a plain log is what ``--fast`` trades it for (figures in docs/performance.md).
+
+    ``push(radiance)`` returns ``[(k, display, focus)]`` at once (no look-ahead); ``finish()``
+    returns ``[]``: the interface of :class:`StreamingLocal`.
+    """
+
+    _MAX_SAMPLES = 65536
+
+    def __init__(self, *, decades: float = SFF_DECADES, display_gamma: float = 2.2, white_quantile: float = 0.999):
+        if not decades > 0:
+            raise ValueError(f"decades must be > 0, got {decades}")
+        self.decades, self.display_gamma, self.white_quantile = float(decades), float(display_gamma), float(white_quantile)
+        self.white: float | None = None
+        self._n = 0
+
+    def push(self, radiance) -> list:
+        rad = np.asarray(radiance, dtype=np.float32)
+        lum = luminance(rad, colour=rad.ndim == 3)
+        if self.white is None:
+            stride = max(1, math.ceil(math.sqrt(lum.size / self._MAX_SAMPLES)))
+            w = float(np.quantile(lum[::stride, ::stride], self.white_quantile))
+            self.white = w if w > 0 else (float(lum.max()) or 1.0)
+        import cv2  # its log and pow are vectorised: 5-20x NumPy's on one core
+
+        inv = np.float32(1.0 / self.white)
+        floor = np.float32(10.0 ** (-self.decades))
+        focus = cv2.log(np.maximum(lum * inv, floor))  # natural log
+        focus *= np.float32(1.0 / (self.decades * math.log(10.0)))
+        focus += np.float32(1.0)
+        display = cv2.pow(np.clip(rad * inv, 0.0, 1.0), 1.0 / self.display_gamma)
+        k, self._n = self._n, self._n + 1
+        return [(k, display, focus)]
+
+    def finish(self) -> list:
+        return []
