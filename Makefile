@@ -25,11 +25,13 @@ demo: bytecode
 test: bytecode
 	$(PY) -m pytest -q -n 2 tests
 
+# the speed figures of docs/performance.md (about 8 minutes on 2 cores): defaults, --stream, --fast and the
+# OpenCV peer alternated on the 70-frame and the 2 MP x 30 stacks, then --follow at 20 frames/s
 bench: bytecode
-	$(PY) benchmarks/bench_focus.py
-	$(PY) benchmarks/bench_reconstruct.py
-	$(PY) benchmarks/bench_hdr.py
+	$(PY) benchmarks/bench_hdr.py --big
 	$(PY) benchmarks/bench_follow.py
+	$(PY) benchmarks/bench_follow.py --fast
+	$(PY) benchmarks/bench_focus.py
 	$(PY) benchmarks/bench_floor.py
 
 # the validation table on every data set with truth (docs/validation.md; 6-11 minutes on 2 cores)

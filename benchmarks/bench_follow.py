@@ -1,15 +1,16 @@
 """Keeping up with the camera: ``hdrsff reconstruct --follow`` on an acquisition written at camera speed.
 
 Run: ``.venv/bin/python benchmarks/bench_follow.py [--fps 20] [--width 1024 --height 768] [--stream-depth batch]
-[--aggregation box] [--timeline]``.
+[--aggregation box] [--fast] [--timeline]``.
 
 The metal screw (14 slices x 5 exposures) is simulated once; then a writer thread "acquires" it into a new folder
 at ``--fps`` frames per second (each frame's PNG copied, then, when a slice's bracket is complete, its manifest
 rows appended), while ``hdrsff reconstruct LIVE/manifest.csv --follow --slices 14`` runs as a separate process
 from the first frame on.  Printed: the acquisition time, when the process finished, and the **latency** from the
 last frame to the finished outputs (every file of formats.md written), and when depth.tiff was written; for
-comparison the same process on the complete stack (``--stream`` and defaults) and the OpenCV-only peer of
-``bench_hdr.py``, started after the last frame, and the ratios of the latencies to the peer's time.
+comparison the same options on the complete stack (its frames per second: the per-frame processing rate, start-up
+and outputs included), the defaults and the OpenCV-only peer of ``bench_hdr.py``, started after the last frame,
+and the ratios of the latencies to the peer's time.  ``--fast``: the follow run with the fast preset.
 """
 from __future__ import annotations
 
@@ -32,6 +33,7 @@ def main() -> None:
                     help="the --follow run's --stream-depth (batch: the defaults' depth estimator at the end)")
     ap.add_argument("--aggregation", default="edge", choices=("edge", "box"),
                     help="the --follow run's --aggregation (box: the operator's plain window, faster)")
+    ap.add_argument("--fast", action="store_true", help="the --follow run with --fast (the fast preset)")
     ap.add_argument("--timeline", action="store_true",
                     help="also print when each stage ran, slice by slice (benchmarks/trace_stream.py; the "
                          "process then exits through the interpreter's teardown, a little later)")
@@ -75,8 +77,8 @@ def main() -> None:
         log = tmp / "timeline.txt"
         runner = [str(Path(__file__).with_name("trace_stream.py")), str(log)] if args.timeline else ["-m", "hdrsff"]
         cmd = [sys.executable, *runner, "reconstruct", str(live / "manifest.csv"), "--out", str(tmp / "out"),
-               "--follow", "--slices", str(len(by_z)), "--stream-depth", args.stream_depth,
-               "--aggregation", args.aggregation, "-q"]
+               "--follow", "--slices", str(len(by_z)), "-q"] + (
+            ["--fast"] if args.fast else ["--stream-depth", args.stream_depth, "--aggregation", args.aggregation])
         t_start = time.perf_counter()
         cam = threading.Thread(target=camera)
         cam.start()
@@ -95,21 +97,26 @@ def main() -> None:
         err = float(np.sqrt(np.mean((tifffile.imread(tmp / "out" / "depth.tiff") - truth) ** 2))) / dz
         print(f"--follow   : finished {t_end - t_start:.2f} s after the first frame, "
               f"latency after the last frame {t_end - done['last_frame']:.2f} s "
-              f"(depth.tiff written {depth_at:.2f} s after it); --stream-depth {args.stream_depth}, "
-              f"--aggregation {args.aggregation}, "
-              f"depth RMSE {err:.3f} z-steps")
+              f"(depth.tiff written {depth_at:.2f} s after it); "
+              + ("--fast, " if args.fast else f"--stream-depth {args.stream_depth}, --aggregation {args.aggregation}, ")
+              + f"depth RMSE {err:.3f} z-steps")
         if args.timeline:
             from trace_stream import table
 
             print("timeline, seconds after the last frame:")
             print(table(str(log), done["last_frame_wall"]))
         runs = {}
-        for label, extra in (("--stream", ["--stream"]), ("defaults", [])):
+        same = ["--fast"] if args.fast else ["--stream", "--stream-depth", args.stream_depth,
+                                             "--aggregation", args.aggregation]
+        for label, extra in (("same, whole", same), ("defaults", [])):
             t0 = time.perf_counter()
             subprocess.run([sys.executable, "-m", "hdrsff", "reconstruct", str(src / "manifest.csv"), "--out",
                             str(tmp / f"out-{label}"), "-q", *extra], check=True)
             runs[label] = time.perf_counter() - t0
             print(f"{label:11s}: {runs[label]:.2f} s when started after the last frame")
+        # the per-frame processing rate: the follow run's options on the complete stack, start-up included
+        print(f"per-frame processing: {n_frames / runs['same, whole']:.1f} frames/s "
+              f"({' '.join(same)} on the complete stack, start-up and outputs included)")
         from bench_hdr import HERE, PEER  # the OpenCV-only peer of benchmarks/bench_hdr.py
 
         t0 = time.perf_counter()

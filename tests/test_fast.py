@@ -13,7 +13,7 @@ from hdrsff import io as hio
 from hdrsff.options import ReconstructOptions
 from hdrsff.pipeline import reconstruct
 from hdrsff.stream import reconstruct_stream, stack_slices
-from hdrsff.tonemap.local import SFF_DECADES, StreamingLog
+from hdrsff.tonemap.local import LOG_DECADES, StreamingLog
 
 INDEPENDENT = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "independent_sim"
 
@@ -49,7 +49,7 @@ def _opencv_peer(manifest: Path) -> tuple[np.ndarray, np.ndarray]:
 def test_fast_is_more_accurate_than_the_opencv_pipeline_on_independent_scenes(scene):
     """On independent_sim (another renderer, exact truth) the fast preset's depth error is well below
     the OpenCV pipeline's (measured, RMSE in z-steps over the mask, fast / peer: letter 0.33 / 1.28,
-    chip 1.24 / 4.57, dome 0.62 / 2.05; every scene in docs/performance.md)."""
+    chip 1.24 / 4.57, dome 0.66 / 2.05; every scene in docs/performance.md)."""
     folder = INDEPENDENT / scene
     if not (folder / "truth.npy").is_file():
         pytest.skip("independent_sim not found")
@@ -129,7 +129,7 @@ def test_streaming_log_is_the_log_encoding_relative_to_the_first_slices_white():
     tm, out = run(1.0)
     assert tm.white == pytest.approx(float(np.quantile(slices[0], 0.999)), rel=0.05)
     for s, (k, disp, foc) in zip(slices, out):
-        want = np.maximum(1 + np.log10(s / np.float32(tm.white)) / SFF_DECADES, 0)
+        want = np.maximum(1 + np.log10(s / np.float32(tm.white)) / LOG_DECADES, 0)
         np.testing.assert_allclose(foc, want, atol=2e-5)
         np.testing.assert_allclose(disp, np.clip(s / tm.white, 0, 1) ** (1 / 2.2), atol=2e-5)
     _, scaled = run(1000.0)

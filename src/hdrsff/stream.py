@@ -585,6 +585,9 @@ class StreamDepth(Stage):
                 else:
                     thr = _PEAK_RATIO_DB if o.threshold_db is None else float(o.threshold_db)
                     reliable = rel >= np.float32(thr)
+                    if o.fast:  # isolated reliable pixels are the noise peaks of a textureless patch
+                        frac = cv2.blur(reliable.astype(np.float32), (_FAST_SUPPORT_PX, _FAST_SUPPORT_PX))
+                        reliable &= frac >= np.float32(_FAST_SUPPORT_FRACTION)
                 if n >= 3 and not o.fast:  # peaks that are a brighter neighbour's defocused edge (gates.halo)
                     reliable &= ~work.halo_state.result()
                 depth0 = index_to_z(sub, z)  # the fractional index runs along the arrival order
@@ -736,3 +739,10 @@ STREAM_REGISTRATION_SIZE = 256
 _PEAK_RATIO_DB = 3.0
 """Pixels whose focus peak is less than this far (dB) above the curve's mean are refilled from
 reliable neighbours (a flat curve: no texture, or saturated in every exposure)."""
+
+_FAST_SUPPORT_PX = 9
+_FAST_SUPPORT_FRACTION = 0.5
+"""The fast preset keeps a reliable pixel only where at least this fraction of the ``_FAST_SUPPORT_PX``
+square around it is reliable too: the peak-to-mean test passes scattered noise peaks in a textureless
+background, which the fill would otherwise spread (benchmark stack, 1024 x 768: depth RMSE 2.52 -> 2.02
+z-steps; independent_sim unchanged but dome 0.617 -> 0.659; docs/performance.md)."""

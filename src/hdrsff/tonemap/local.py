@@ -684,6 +684,12 @@ class StreamingLocal:
         return out
 
 
+LOG_DECADES = 6.0
+"""Decades below white that :class:`StreamingLog`'s focus images keep (``D``): two more than FS-LTMO's
+:data:`SFF_DECADES`, since no base compression lifts the shadows (benchmark stack, fast preset: depth
+RMSE 3.54 at 4 decades, 2.52 at 6 and 8; independent_sim unchanged)."""
+
+
 class StreamingLog:
     """The fast preset's tone mapping of slices that arrive one at a time: the log of the merged
     luminance, no local decomposition.
@@ -691,8 +697,9 @@ class StreamingLog:
     White ``Y_w`` is the 99.9th luminance percentile of the first slice pushed (on a grid
     subsampled to at most ~65 000 samples), then fixed for the stack.  Each slice gives
 
-    * its focus image ``V = max(1 + log10(Y / Y_w) / D, 0)`` (``D = decades``): the encoding of
-      :func:`sff_stack` without FS-LTMO's base compression, unclipped above white, so that a focus
+    * its focus image ``V = max(1 + log10(Y / Y_w) / D, 0)`` (``D = decades``, default
+      :data:`LOG_DECADES`): the encoding of :func:`sff_stack` without FS-LTMO's base compression,
+      unclipped above white, so that a focus
       measure responds to the same relative texture alike in shadows and highlights;
     * its display image ``clip(C / Y_w, 0, 1) ** (1 / display_gamma)`` per channel.
 
@@ -706,7 +713,8 @@ class StreamingLog:
 
     _MAX_SAMPLES = 65536
 
-    def __init__(self, *, decades: float = SFF_DECADES, display_gamma: float = 2.2, white_quantile: float = 0.999):
+    def __init__(self, *, decades: float | None = None, display_gamma: float = 2.2, white_quantile: float = 0.999):
+        decades = LOG_DECADES if decades is None else decades
         if not decades > 0:
             raise ValueError(f"decades must be > 0, got {decades}")
         self.decades, self.display_gamma, self.white_quantile = float(decades), float(display_gamma), float(white_quantile)
