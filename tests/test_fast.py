@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _synth import modified_laplacian_volume
 
 from hdrsff import io as hio
 from hdrsff.options import ReconstructOptions
@@ -35,14 +36,12 @@ def _opencv_peer(manifest: Path) -> tuple[np.ndarray, np.ndarray]:
     imgs, t = load(zs[len(zs) // 2])
     crf = cv2.createCalibrateDebevec().process(imgs, t)
     merge = cv2.createMergeDebevec()
-    k = np.array([[1.0, -2.0, 1.0]], np.float32)
-    vol = []
+    logs = []
     for z in zs:
         imgs, t = load(z)
-        g = np.log(cv2.cvtColor(merge.process(imgs, t, crf), cv2.COLOR_BGR2GRAY) + 1e-6)
-        ml = np.abs(cv2.filter2D(g, -1, k)) + np.abs(cv2.filter2D(g, -1, k.T))
-        vol.append(cv2.blur(ml, (9, 9)))
-    return np.asarray(zs, np.float32)[np.argmax(np.stack(vol), axis=0)], np.asarray(zs)
+        logs.append(np.log(cv2.cvtColor(merge.process(imgs, t, crf), cv2.COLOR_BGR2GRAY) + 1e-6))
+    vol = modified_laplacian_volume(np.stack(logs), 9)
+    return np.asarray(zs, np.float32)[np.argmax(vol, axis=0)], np.asarray(zs)
 
 
 @pytest.mark.parametrize("scene", ["letter", "chip", "dome"])

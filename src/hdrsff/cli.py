@@ -113,7 +113,6 @@ def reconstruct(
             bar.update(task, description=stage, completed=done, total=total)
 
         if streaming:
-            from . import io as hio
             from . import stream as streams
             from .response import Response
 
@@ -122,15 +121,9 @@ def reconstruct(
             if follow:
                 src = streams.follow(stack, z_step=z_step, bracket=opts.bracket, pattern=glob, slices=slices,
                                      timeout_s=follow_timeout)
+                rec = streams.reconstruct_stream(src, opts, progress=progress, source=stack)
             else:
-                kw = {"pattern": glob} if glob else {}
-                if bracket != 1:
-                    kw["bracket"] = bracket
-                loaded = hio.load_stack(stack, z_step=z_step, **kw)
-                src = streams.stack_slices(loaded)
-            rec = streams.reconstruct_stream(src, opts, progress=progress, source=stack)
-            if not follow:  # the input's pixel size, for the outputs
-                rec.stack.pixel_size_um, rec.stack.pixel_size_from = loaded.pixel_size_um, loaded.pixel_size_from
+                rec = streams.reconstruct_stack(stack, opts, progress=progress)
         else:
             rec = pipeline.reconstruct(stack, opts, progress=progress)
         bar.update(task, description="writing")

@@ -49,8 +49,10 @@ def reconstruct(source, options: ReconstructOptions | None = None, *,
     ``progress(stage, done, total)`` is called as slices are processed.
     """
     opts = ReconstructOptions.of(options, **overrides)
-    if opts.fast:  # the fast preset is the streaming reconstruction of the loaded stack
-        return _fast(source, opts.fast_preset(), progress)
+    if opts.fast:  # the fast preset is the streaming reconstruction of the stack
+        from .stream import reconstruct_stack
+
+        return reconstruct_stack(source, opts.fast_preset(), progress=progress)
     opts.checked_batch()
     work = run([
         Load(source),                       # the stack, the memory check, a saved response
@@ -64,18 +66,6 @@ def reconstruct(source, options: ReconstructOptions | None = None, *,
         Fuse(),                             # the all-in-focus image
     ], Work(opts, progress))
     return _reconstruction(work)
-
-
-def _fast(source, opts: ReconstructOptions, progress) -> "Reconstruction":
-    """:func:`reconstruct` with ``fast=True``: :func:`hdrsff.stream.reconstruct_stream` over the stack's slices."""
-    from .stages import open_stack
-    from .stream import reconstruct_stream, stack_slices
-
-    opts.checked_stream()
-    stack = open_stack(source, opts)
-    rec = reconstruct_stream(stack_slices(stack), opts, progress=progress, source=stack.source)
-    rec.stack.pixel_size_um, rec.stack.pixel_size_from = stack.pixel_size_um, stack.pixel_size_from
-    return rec
 
 
 def _reconstruction(work: Work) -> "Reconstruction":

@@ -47,7 +47,7 @@ from .focus.running import RELIABILITY_HALF, AdaptiveFit, StreamingDepth  # noqa
 from .options import ALIGN_STILL_PX, STREAM_DEPTHS  # noqa: F401  (STREAM_DEPTHS re-exported)
 from .runner import Stage
 
-__all__ = ["StreamingDepth", "reconstruct_stream", "follow", "stack_slices"]
+__all__ = ["StreamingDepth", "reconstruct_stream", "reconstruct_stack", "follow", "stack_slices"]
 
 
 @dataclass
@@ -63,6 +63,21 @@ def stack_slices(stack: "hio.Stack") -> Iterator[_Arrived]:
     for k, arrays in stack.iter_slices():
         sl = stack.slices[k]
         yield _Arrived(sl.z_um, arrays, [f.exposure_s for f in sl.frames], list(sl.frames))
+
+
+def reconstruct_stack(source, options: "ReconstructOptions | None" = None, *, progress=None, **overrides):
+    """:func:`reconstruct_stream` over a complete stack: ``source`` as :func:`hdrsff.reconstruct` takes it
+    (a path, read with the options' ``z_step``, ``pattern`` and ``bracket``, or a :class:`hdrsff.io.Stack`),
+    its slices decoded a few ahead (:func:`stack_slices`); the result keeps the input's pixel size."""
+    from .options import ReconstructOptions
+    from .stages import open_stack
+
+    opts = ReconstructOptions.of(options, **overrides).checked_stream()
+    stack = open_stack(source, opts)
+    rec = reconstruct_stream(stack_slices(stack), opts, progress=progress,
+                             source=stack.source if isinstance(source, hio.Stack) else source)
+    rec.stack.pixel_size_um, rec.stack.pixel_size_from = stack.pixel_size_um, stack.pixel_size_from
+    return rec
 
 
 def follow(source, *, z_step: float | None = None, bracket: int = 1, pattern: str | None = None,

@@ -35,6 +35,7 @@ import math
 from dataclasses import dataclass
 from typing import Sequence
 
+import cv2
 import numpy as np
 
 from .primitives import (as_mask, encode, guided_filter, log_luminance, luminance,
@@ -728,8 +729,7 @@ class StreamingLog:
             stride = max(1, math.ceil(math.sqrt(lum.size / self._MAX_SAMPLES)))
             w = float(np.quantile(lum[::stride, ::stride], self.white_quantile))
             self.white = w if w > 0 else (float(lum.max()) or 1.0)
-        import cv2  # its log and pow are vectorised: 5-20x NumPy's on one core
-
+        # cv2's log and pow are vectorised: 5-20x NumPy's on one core
         inv = np.float32(1.0 / self.white)
         floor = np.float32(10.0 ** (-self.decades))
         focus = cv2.log(np.maximum(lum * inv, floor))  # natural log
