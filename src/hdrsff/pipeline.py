@@ -19,16 +19,13 @@ from typing import Callable
 
 import numpy as np
 
-from ._version import __version__
-from . import io as hio
-from .focus.depth import DepthResult
 from .options import AGGREGATIONS, ALIGN_STILL_PX, INTERPOLATIONS, METHODS, ReconstructOptions
-from .outputs import MESH_FACES, _rounded, write_outputs
-from .result import Reconstruction, _specimen_stats  # noqa: F401 - importable from here
-from .runner import Timer as _Timer, Work, run
+from .outputs import MESH_FACES, write_outputs
+from .result import Reconstruction
+from .runner import Work, run
 from .stages import (CALIBRATION_SLICES, Calibrate, EstimateDepth, Fuse, HdrStage, Load, MeasureFocus, Merge,
                      Register, Segment, ToneMap, batch_memory_bytes, calibration_slices as _calibration_slices,
-                     check_memory as _check_memory, focus_volume_of, hdr_focus_images)
+                     focus_volume_of, hdr_focus_images)  # noqa: F401 - _calibration_slices: for cli, tests
 
 __all__ = ["reconstruct", "ReconstructOptions", "Reconstruction", "write_outputs", "hdr_stage", "load_focus_stack",
            "focus_volume_of", "hdr_focus_images", "batch_memory_bytes", "HdrStage", "FocusStack", "MESH_FACES",

@@ -26,7 +26,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from ._filters import REPLICATE, SYMMETRIC, as_float, box_mean, box_mean_nonneg, fdiff_x, fdiff_y, local_var
+from ._filters import REPLICATE, SYMMETRIC, as_float, box_mean_nonneg, fdiff_x, fdiff_y, local_var
 from .registry import register
 
 __all__ = [

@@ -17,7 +17,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from ._filters import LAPLACIAN_MATLAB, REPLICATE, SYMMETRIC, as_float, box_mean, box_mean_nonneg, box_sum, conv, local_var
+from ._filters import LAPLACIAN_MATLAB, REPLICATE, SYMMETRIC, as_float, box_mean_nonneg, box_sum, conv, local_var
 from .registry import register
 
 __all__ = [

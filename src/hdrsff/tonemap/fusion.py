@@ -31,7 +31,7 @@ import math
 import cv2
 import numpy as np
 
-from .primitives import luminance, synthesize_brackets
+from .primitives import synthesize_brackets
 from .registry import register
 
 __all__ = [
