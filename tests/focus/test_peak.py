@@ -81,6 +81,24 @@ def test_corrects_a_known_periodic_bias_without_truth():
     assert np.median(np.abs(out - truth)) < 0.5 * e_before
 
 
+def test_strong_bias_on_a_gentle_slope_is_removed():
+    """A gentle plane (0.0105 slices/px, as independent_sim's letter card) whose estimates lock onto the
+    slices (``1 + b'`` down to 0.4): its treads are nearly flat even smoothed over the slope window, so
+    a selection by the smoothed slope that left them out would count the risers only (with
+    ``MIN_SLOPE = 0.01`` the terrace doubled, 0.096 -> 0.200).  Every phase counts: <= 0.03 slices."""
+    h, w, p = 96, 320, 8
+    xx = np.mgrid[0:h, 0:w][1].astype(np.float32)
+    truth = (0.6 + 0.0105 * xx).astype(np.float32)
+    f = truth - np.floor(truth)
+    est = truth - 0.6 * np.sin(2 * np.pi * f) / (2 * np.pi)
+    est = (est + np.random.default_rng(3).normal(0, 0.05, est.shape)).astype(np.float32)
+    b0, _ = bias_curve(est, truth, np.ones(est.shape, bool))
+    out, mp = PK.equalise_offsets(est, np.ones(est.shape, bool), p)
+    b1, _ = bias_curve(out, truth, np.ones(est.shape, bool))
+    assert b0 > 0.08, b0
+    assert b1 <= 0.03, f"terrace {b0:.3f} -> {b1:.3f} slices"
+
+
 def test_map_is_monotone_odd_and_fixes_samples_and_midpoints():
     h, w, p = 96, 320, 14
     xx = np.mgrid[0:h, 0:w][1].astype(np.float32)

@@ -493,8 +493,12 @@ SLOPE_SMOOTH_PX = 12.0
 """Gaussian sigma (px) of the smoothed sub-slice map whose gradient selects the sloping pixels."""
 RESIDUAL_SMOOTH_PX = 3.0
 """Gaussian sigma (px) of the smoothed sub-slice map a counted pixel must lie near."""
-MIN_SLOPE = 0.01
-"""Slices per pixel: flatter pixels (plateaus, whose phase is one value) do not count."""
+MIN_SLOPE = 0.004
+"""Slices per pixel: flatter pixels (plateaus, whose phase is one value) do not count.  Low enough that
+the treads of a gentle slope count: where the estimates lock onto the slices, a plane of 0.01 slices/px
+smoothed over :data:`SLOPE_SMOOTH_PX` still dips to a few thousandths on its treads, and a threshold
+there would count the risers only -- it doubled the terrace of ``independent_sim``'s letter card
+(0.01: 0.159 slices; 0.004: 0.019)."""
 MAX_SLOPE = 0.5
 """Slices per pixel: steeper pixels (steps, noise) do not count."""
 SLOPE_AGREEMENT = 0.3
@@ -591,7 +595,13 @@ def offset_mapping(sub, valid, p: int, *, bins: int = PHASE_BINS, min_weight: fl
             (np.abs(s - ss) < MAX_RESIDUAL) & (s > 0.5) & (s < p - 1.5)
     if not use.any():
         return OffsetMapping.identity(bins)
-    x = s[use].astype(np.float64)
+    return _phase_map(s[use], p, bins, min_weight)
+
+
+def _phase_map(x, p: int, bins: int, min_weight: float) -> OffsetMapping:
+    """The equalisation map of the estimated offsets ``x`` (fractional slice indices of the counted
+    pixels) of a stack of ``p`` slices (:func:`offset_mapping`)."""
+    x = np.asarray(x, np.float64)
     w = np.ones(x.size)
     total = float(x.size)
     nb = bins * (p - 1)
