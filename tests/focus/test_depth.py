@@ -618,3 +618,30 @@ def test_take_on_row_blocks_and_threaded_row_evaluation_are_exact(monkeypatch):
     for a, b in zip(threaded, serial):
         assert np.array_equal(a, b)
     assert np.array_equal(depth, depth1)
+
+
+def test_clear_end_peaks_are_reliable_whatever_their_fit_error(monkeypatch):
+    """A surface at the first slice gives a cusp-shaped end peak (log-convex: not a Gaussian), whose
+    one-sided fit error ``R`` falls below the adaptive threshold that the interior Gaussian peaks
+    set; such a peak, ``END_CLEAR`` times its curve's median, is right and stays reliable, while a
+    flat noise curve whose maximum happens to lie at the end stays unreliable."""
+    p, h, w = 14, 40, 90
+    k = np.arange(p, dtype=np.float32)[:, None, None]
+    rng = np.random.default_rng(4)
+    mu = np.broadcast_to(np.linspace(3, 10, w, dtype=np.float32), (h, w))
+    vol = np.exp(-0.5 * ((k - mu) / 1.2) ** 2)  # interior Gaussian peaks: a high median R
+    # columns 0-29: a surface at slice 0, the curve of a mould pixel beside the die of the widened
+    # simulator's chip under a ring light (SML; the die's edge at the last slice leaks into its window)
+    end = np.array([1.0, 0.3, 0.09, 0.06, 0.05, 0.03, 0.02, 0.02, 0.03, 0.05, 0.05, 0.06, 0.1, 0.13], np.float32)
+    vol[:, :, :30] = end[:, None, None]
+    vol[:, :, 30:40] = 1.0  # columns 30-39: flat curves, noise only
+    vol = (vol * (1 + 0.01 * rng.standard_normal(vol.shape))).astype(np.float32)
+    vol[0, :, 30:40] = vol[:, :, 30:40].max(axis=0) * 1.01  # their maximum at the end
+    kw = dict(fill=False, peak_floor_db=None)
+    r = estimate_depth(vol, None, **kw)
+    cusp, flat = (slice(None), slice(0, 30)), (slice(None), slice(30, 40))
+    assert (r.reliability[cusp] < r.threshold_db).mean() > 0.9  # the premise: R rejects the cusps
+    assert r.reliable[cusp].all() and np.all(r.subslice[cusp] == 0)
+    assert not r.reliable[flat].any()
+    monkeypatch.setattr(D, "END_CLEAR", np.inf)  # without the rule: the cusps are unreliable
+    assert not estimate_depth(vol, None, **kw).reliable[cusp].any()

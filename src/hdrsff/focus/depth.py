@@ -35,8 +35,8 @@ import numpy as np
 
 from . import peak as _peak
 from .fill import FILL_SIGMA_RANGE, _median, fill_unreliable
-from .gates import (BIMODAL_RATIO, END_PROMINENCE, HALO_CONTRAST, HALO_DRIFT, HALO_MARGIN, PEAK_FLOOR_DB,
-                    REPICK_WEIGHT, _apply_gates, _halo_state, _median_and_bimodal, _repick)
+from .gates import (BIMODAL_RATIO, END_CLEAR, END_PROMINENCE, HALO_CONTRAST, HALO_DRIFT, HALO_MARGIN, PEAK_FLOOR_DB,
+                    REPICK_WEIGHT, _apply_gates, _end_clear, _halo_state, _median_and_bimodal, _repick)
 from .peak import _fit
 from .reliability import DEFAULT_THRESHOLD_DB, _adaptive_threshold, _fit_error, _reliability_of
 from .zaxis import _by_rows, _check_volume, _check_z, argmax_z, index_to_z, z_to_index
@@ -156,7 +156,10 @@ def _finish(volume, z, index, *, interpolation, window, median, threshold_db, fi
         med, bim = gates.result() if gates is not None else (None, None)
         state = halo_job.result() if halo_job is not None else None
     # 2. the end, bimodality and floor gates
-    reliable = _apply_gates(valid & (r >= thr), index, peak, med, bim, p, end_prominence=end_prominence,
+    passed = valid & (r >= thr)
+    if med is not None and end_prominence is not None:  # clear end peaks pass whatever their fit error
+        passed |= valid & _end_clear(index, peak, med, p, END_CLEAR)
+    reliable = _apply_gates(passed, index, peak, med, bim, p, end_prominence=end_prominence,
                             peak_floor_db=peak_floor_db, degree=degree)
     # 3. the halo gate, and the re-pick of the clear halo peaks (re-tested on their lowered curves)
     repicked = None

@@ -26,7 +26,7 @@ from .reliability import _adaptive_threshold, _fit_error, _reliability_of
 from .zaxis import _by_rows, _check_volume, _take
 
 __all__ = [
-    "END_PROMINENCE", "BIMODAL_RATIO", "BIMODAL_SEPARATION", "PEAK_FLOOR_DB", "HALO_DRIFT", "HALO_CONTRAST",
+    "END_PROMINENCE", "END_CLEAR", "BIMODAL_RATIO", "BIMODAL_SEPARATION", "PEAK_FLOOR_DB", "HALO_DRIFT", "HALO_CONTRAST",
     "HALO_MARGIN", "REPICK_DRIFT", "REPICK_WEIGHT", "REPICK_RAMP",
     "median_z", "bimodal", "halo", "HaloState", "halo_repick",
     "operator_degree", "operator_ramp_response", "repick_drift_for",
@@ -36,6 +36,14 @@ __all__ = [
 END_PROMINENCE = 2.0
 """A peak at the first or last slice is reliable only if it is at least this many times the median of
 its focus curve (see :func:`hdrsff.focus.depth.estimate_depth`)."""
+
+END_CLEAR = 4.0
+"""A peak at the first or last slice at least this many times the median of its focus curve is a clear
+peak, reliable whatever the fit error ``R`` says (the other gates still apply): the one-sided fit of a
+surface that lies at the end of the stack meets a cusp, not a Gaussian, and its ``R`` falls below the
+threshold while the depth, clamped to the end slice, is right.  The widened simulator's chip under a
+ring light (surfaces at both ends): 99.9 % of its end pixels below the threshold had their argmax
+within one slice of the truth, and the fill that replaced them took the die's depth into the mould."""
 
 BIMODAL_RATIO = 0.5
 """A focus curve with a second, separate local maximum at least this fraction of its peak is
@@ -78,6 +86,13 @@ def _end_prominent(index, peak, median, p: int, prominence: float) -> np.ndarray
     lower than ``prominence`` times the median of its curve (:data:`END_PROMINENCE`)."""
     end = (index == 0) | (index == p - 1)
     return ~end | (peak >= np.float32(prominence) * median)
+
+
+def _end_clear(index, peak, median, p: int, clear: float) -> np.ndarray:
+    """True where the peak is at the first or last slice and at least ``clear`` times the median of its
+    curve (:data:`END_CLEAR`)."""
+    end = (index == 0) | (index == p - 1)
+    return end & (peak >= np.float32(clear) * median)
 
 
 def _floor_level(peak: np.ndarray, peak_floor_db: float, degree) -> np.float32:
@@ -500,11 +515,13 @@ def _retest(volume, index, pick, found, halo_p, floor, first: dict, *, z_fit, in
     fpos = np.flatnonzero(found.reshape(-1)[flat])  # positions of the found pixels among `flat`
     ffl = flat[fpos]
     fcols, fix = cols[:, :, fpos], ix[:, fpos]
-    ok = valid.reshape(-1)[ffl] & (r.reshape(-1)[ffl] >= thr)
+    fvalid = valid.reshape(-1)[ffl]
+    ok = fvalid & (r.reshape(-1)[ffl] >= thr)
     fpeak = peak.reshape(-1)[ffl]
     if p >= 3 and (end_prominence is not None or bimodal_ratio is not None):
         med = median_z(fcols)[0]
         if end_prominence is not None:
+            ok |= fvalid & _end_clear(fix[0], fpeak, med, p, END_CLEAR)
             ok &= _end_prominent(fix[0], fpeak, med, p, end_prominence)
         if bimodal_ratio is not None:
             ok &= ~bimodal(fcols, fix, bimodal_ratio, median=med[None])[0]
