@@ -31,3 +31,20 @@ def test_slope_model_monotone_and_anchored():
     assert np.all(np.diff(g) > 0)
     with pytest.raises(ValueError, match="unknown model"):
         calibrate_debevec(stacks, times, model="nope")
+
+
+@pytest.mark.parametrize("name, want", [("gamma_2st_5", "slope"), ("scurve_3st_4", "slope"),
+                                        ("knee_2st_5", "debevec"), ("knee_1st_5", "debevec")])
+def test_auto_takes_the_log_slope_curve_unless_it_misfits(name, want):
+    """``model="auto"``: the log-slope curve on gamma and S-curves, Debevec's on a sharp knee 1-2 stops
+    apart (outside the log-slope model, whose misfit there is 2-3 times the free-form curve's); its
+    error is then the smaller of the two within 10 %."""
+    from hdrsff.response import calibrate
+
+    stacks, times, truth = response_case(name, 0)
+    auto = calibrate(stacks, times, "auto")
+    err = {m: rms_stops(calibrate_debevec(stacks, times, model=m).log_exposure, truth, 32, 250)[0]
+           for m in ("debevec", "slope")}
+    got = rms_stops(auto.log_exposure, truth, 32, 250)[0]
+    assert auto.method == want
+    assert got <= 1.1 * min(err.values()), (got, err)

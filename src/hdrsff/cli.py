@@ -49,7 +49,7 @@ def reconstruct(
     align_still_px: Optional[float] = typer.Option(None, "--align-still-px", help="A stack that a quick registration (at 256 px) finds moving by no more than this many pixels is not resampled (default 0.2); 0 = always align."),
     tonemap: str = typer.Option("local", "--tonemap", help="Tone mapper for HDR brackets (see `hdrsff tonemappers`)."),
     response: Optional[Path] = typer.Option(None, "--response", help="Saved response curve CSV (skip calibration)."),
-    response_method: str = typer.Option("debevec", "--response-method", help="debevec | robertson | mitsunaga | slope (brackets 3 stops apart)."),
+    response_method: str = typer.Option("debevec", "--response-method", help="debevec | robertson | mitsunaga | slope (brackets 3 stops apart) | auto (slope unless it misfits the data)."),
     save_radiance: bool = typer.Option(False, "--save-radiance", help="Also write the merged radiance (HDR input)."),
     save_tonemapped: bool = typer.Option(False, "--save-tonemapped", help="Also write the 8-bit tone-mapped slices."),
     pixel_size: Optional[float] = typer.Option(None, "--pixel-size", help="Pixel size on the specimen in micrometres (mesh, x3p, report); default: the stack's metadata (OME PhysicalSizeX, ImageJ resolution, OME-Zarr scale), else 1."),
@@ -262,7 +262,7 @@ def experiment(
 def calibrate(
     stack: Path = typer.Argument(..., help="CSV manifest (or folder) with exposure brackets."),
     out_csv: Path = typer.Option(..., "--out", "-o", help="Response CSV to write (a PNG plot goes beside it)."),
-    method: str = typer.Option("debevec", "--method", help="debevec | robertson | mitsunaga | slope (brackets 3 stops apart)."),
+    method: str = typer.Option("debevec", "--method", help="debevec | robertson | mitsunaga | slope (brackets 3 stops apart) | auto (slope unless it misfits the data)."),
     z_step: Optional[float] = typer.Option(None, "--z-step", help="Slice spacing in micrometres (folder/TIFF input; "
                                            "not needed: calibration does not use z)."),
     glob: Optional[str] = typer.Option(None, "--glob", help="Folder input: only images matching this pattern."),

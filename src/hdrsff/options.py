@@ -60,7 +60,7 @@ class ReconstructOptions:
     * ``tonemap``: tone mapper (:data:`hdrsff.tonemap.TONEMAPPERS`); ``"local"`` is FS-LTMO.
     * ``response``: a saved camera response (a CSV path or a :class:`hdrsff.response.Response`)
       used instead of calibrating; ``response_method``: the calibration
-      (``"debevec"``, ``"robertson"``, ``"mitsunaga"``, ``"slope"``).
+      (``"debevec"``, ``"robertson"``, ``"mitsunaga"``, ``"slope"``, ``"auto"``).
     * ``keep_radiance``: keep the merged radiance in the result (for ``save_radiance``).
 
     Alignment and segmentation:

@@ -16,7 +16,9 @@ up to one global scale per channel, from differently exposed images of a static 
 * :func:`calibrate_mitsunaga` (:mod:`.mitsunaga`) -- Mitsunaga & Nayar 1999 (CVPR), "Radiometric self
   calibration": a polynomial inverse response fitted to ratios of consecutive exposures (spec 1.3);
 * :func:`calibrate_slope` (:mod:`.slope`) -- Debevec & Malik's system with the curve's log slope as a
-  P-spline (:mod:`.logslope`).
+  P-spline (:mod:`.logslope`);
+* :func:`calibrate_auto` (:mod:`.slope`) -- the log-slope curve unless its misfit to the data shows the
+  camera's curve lies outside that model (a sharp knee), then Debevec's.
 
 :func:`calibrate` picks one by name (:data:`METHODS`).  A bracket may be given for several focal slices:
 samples are drawn from all of them (:mod:`.sampling`), which widens the set of radiances a bracket sees.
@@ -65,7 +67,7 @@ from .sampling import (
     robertson_weights,
     select_samples,
 )
-from .slope import calibrate_slope
+from .slope import calibrate_auto, calibrate_slope
 
 __all__ = [
     "Response",
@@ -76,6 +78,8 @@ __all__ = [
     "calibrate_debevec",
     "calibrate_robertson",
     "calibrate_mitsunaga",
+    "calibrate_slope",
+    "calibrate_auto",
     "calibrate",
     "METHODS",
 ]
@@ -85,11 +89,12 @@ METHODS = {
     "robertson": calibrate_robertson,
     "mitsunaga": calibrate_mitsunaga,
     "slope": calibrate_slope,
+    "auto": calibrate_auto,
 }
 
 
 def calibrate(stacks, exposures_s, method: str = "debevec", **kw) -> Response:
-    """Recover the camera response with ``method`` ("debevec", "robertson", "mitsunaga" or "slope").
+    """Recover the camera response with ``method`` ("debevec", "robertson", "mitsunaga", "slope" or "auto").
 
     ``stacks``: one (Q,H,W[,3]) uint8 bracket per focal slice; ``exposures_s``: (Q,) or (S,Q) seconds;
     other keywords go to the method's function.

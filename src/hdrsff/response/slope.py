@@ -18,3 +18,9 @@ def calibrate_slope(stacks, exposures_s, **kw) -> Response:
     resp = calibrate_debevec(stacks, exposures_s, model="slope", **kw)
     resp.method = "slope"
     return resp
+
+
+def calibrate_auto(stacks, exposures_s, **kw) -> Response:
+    """:func:`calibrate_debevec` with ``model="auto"``: the log-slope curve where it fits the data, else
+    Debevec's (:data:`hdrsff.response.debevec.LACK_OF_FIT`); ``Response.method`` says which."""
+    return calibrate_debevec(stacks, exposures_s, model="auto", **kw)
