@@ -139,6 +139,17 @@ def _arr(obj):
     return np.asarray(obj, dtype=np.float64)
 
 
+def _heights(trace):
+    """The surface trace's heights (um): float32, or the built-in viewer's 16-bit levels decoded
+    (``offset + level * step``, NaN at 65535); also the step (0 for float32)."""
+    z = _arr(trace["z"])
+    if "zscale" not in trace:
+        return z, 0.0
+    off, step = trace["zscale"]
+    assert z.dtype == np.uint16
+    return np.where(z == 65535, np.nan, off + z.astype(np.float64) * step), float(step)
+
+
 def _data_uri_image(src):
     assert src.startswith("data:image/png;base64,")
     img = cv2.imdecode(np.frombuffer(base64.b64decode(src.split(",", 1)[1]), np.uint8), cv2.IMREAD_UNCHANGED)
@@ -273,14 +284,19 @@ def test_surface_is_decimated_depth_in_true_micrometres(scene):
     s = surface_stride(H, W, 3000)
     assert s == 3  # hand: stride 2 gives 60*80 = 4800 > 3000, stride 3 gives 40*54 = 2160
     rows, cols = np.arange(s // 2, H, s), np.arange(s // 2, W, s)
-    z = _arr(tr["z"])
+    z, step = _heights(tr)
     assert z.shape == (rows.size, cols.size) and z.size <= 3000
     depth, mask = scene["depth_um"], scene["mask"]
     lo, hi = np.percentile(depth[mask], [0.5, 99.5])
     want = np.clip(depth[np.ix_(rows, cols)], lo, hi)
     inside = mask[np.ix_(rows, cols)]
     assert np.isnan(z[~inside]).all()
-    assert np.allclose(z[inside], want[inside], atol=1e-4)
+    # 16-bit levels over the relief: within half a level (+ float32 rounding) of the depth
+    assert 0 < step <= (want[inside].max() - want[inside].min()) / 65534 * (1 + 1e-9)
+    assert np.abs(z[inside] - want[inside]).max() <= 0.5 * step + 1e-4
+    zp = _arr(_figure(report_html(**{**scene, "max_surface_points": 3000}, viewer="plotly"),
+                      "plot-surface")["data"][0]["z"])  # plotly.js gets float32 heights
+    assert zp.dtype == np.float32 and np.allclose(zp[inside], want[inside], atol=1e-4)
     assert np.allclose(_arr(tr["x"]), cols * PX) and np.allclose(_arr(tr["y"]), rows * PX)
     # texture: the all-in-focus luminance box-averaged over the s x s block of each vertex
     aif = scene["all_in_focus"]
@@ -339,7 +355,7 @@ def test_grey_input_without_optional_parts(scene):
     assert aif.shape == (H, W)
     want = np.rint(np.clip(scene["all_in_focus"][..., 0], 0, 1) * 255)
     assert np.abs(aif.astype(np.float64) - want).max() <= 0.5
-    z = _arr(_figure(text, "plot-surface")["data"][0]["z"])
+    z, _ = _heights(_figure(text, "plot-surface")["data"][0])
     assert z.shape == (H, W) and np.isfinite(z).all()  # no mask: nothing left out, stride 1
 
 
@@ -384,12 +400,13 @@ def _chromium():
     return None
 
 
-def test_report_renders_in_headless_chromium(tmp_path, scene):
+@pytest.mark.parametrize("viewer", ["builtin", "plotly"])
+def test_report_renders_in_headless_chromium(tmp_path, scene, viewer):
     exe = _chromium()
     if exe is None:
         pytest.skip("Chromium not found (Debian: apt-get install -y chromium; .ci/run installs it): "
                     "the rendering test of report.html is skipped")
-    report = write_report(tmp_path / "report.html", **scene)
+    report = write_report(tmp_path / "report.html", **scene, viewer=viewer)
     shot = tmp_path / "screenshot.png"
     cmd = [exe, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
            "--disable-background-networking", "--disable-component-update", "--disable-sync",
@@ -405,10 +422,21 @@ def test_report_renders_in_headless_chromium(tmp_path, scene):
         assert a.get("data-rendered") == "1", f"{pid} not drawn: {a.get('data-error', '')}"
     below = doc.inside("plot-surface")
     classes = " ".join(a.get("class", "") for _, a in below)
-    assert "gl-container" in classes and "main-svg" in classes
+    if viewer == "plotly":
+        assert "gl-container" in classes and "main-svg" in classes
+        assert "WebGL is not supported" not in " ".join(doc.visible_text)
+        line_class = "js-line"
+    else:
+        assert "hv-gl" in classes
+        line_class = "hv-line"
     assert any(t == "canvas" for t, _ in below), "no WebGL canvas in the 3-D plot"
-    assert "WebGL is not supported" not in " ".join(doc.visible_text)
-    assert any(t == "path" and "js-line" in a.get("class", "") for t, a in doc.inside("plot-profile"))
+    assert any(t == "path" and line_class in a.get("class", "") for t, a in doc.inside("plot-profile"))
+    if viewer == "builtin":  # the masked row profile: one pen-down per run of specimen pixels (gaps not joined)
+        paths = [a["d"] for t, a in doc.inside("plot-profile") if t == "path" and line_class in a.get("class", "")]
+        row = scene["mask"][H // 2]
+        runs = int(row[0]) + int(np.count_nonzero(row[1:] & ~row[:-1]))
+        assert paths[1].count("M") == runs and paths[1].count("L") == int(row.sum()) - runs
+        assert paths[0].count("M") == 1  # the dotted background line is whole
 
     img = cv2.imread(str(shot))
     assert img is not None and img.shape[:2] == (2400, 1280)
@@ -425,7 +453,7 @@ def test_report_renders_in_headless_chromium(tmp_path, scene):
     ok, png = cv2.imencode(".png", small, [cv2.IMWRITE_PNG_COMPRESSION, 9])
     assert ok and len(png) < 1_000_000
     (tmp_path / "report_screenshot.png").write_bytes(png.tobytes())
-    if os.environ.get("HDRSFF_UPDATE_DOCS_IMG") == "1":
+    if os.environ.get("HDRSFF_UPDATE_DOCS_IMG") == "1" and viewer == "builtin":
         DOCS_SCREENSHOT.parent.mkdir(parents=True, exist_ok=True)
         DOCS_SCREENSHOT.write_bytes(png.tobytes())
 

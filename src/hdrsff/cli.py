@@ -57,6 +57,7 @@ def reconstruct(
     no_mesh: bool = typer.Option(False, "--no-mesh", help="Do not write the surface mesh."),
     x3p: bool = typer.Option(False, "--x3p", help="Also write surface.x3p (ISO 5436-2) for metrology software."),
     no_report: bool = typer.Option(False, "--no-report", help="Do not write report.html."),
+    report_viewer: str = typer.Option("builtin", "--report-viewer", help="What draws report.html's plots: builtin (a small WebGL/SVG viewer inlined, ~17 kB) | plotly (plotly.js inlined, ~4.8 MB more: hover read-outs, zoom boxes, image export)."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
     fast: bool = typer.Option(False, "--fast", help="The fastest reconstruction that is still more accurate than the OpenCV pipeline: streamed, focus on the log of the merged luminance in the operator's box, the three-point running peak, no registration, segmentation, mesh or report (docs/performance.md)."),
     follow: bool = typer.Option(False, "--follow", help="Process the slices as they are written (a growing manifest, or a folder with --z-step) and finish when --slices have arrived or nothing new came for --follow-timeout s. Implies --stream."),
@@ -77,6 +78,8 @@ def reconstruct(
     # the options of the outputs and of --follow, checked before the stack is read (not after the work)
     if mesh_format not in ("ply", "stl", "obj"):
         raise HdrsffError(f"--mesh-format must be ply, stl or obj, not {mesh_format!r}")
+    if report_viewer not in ("builtin", "plotly"):
+        raise HdrsffError(f"--report-viewer must be builtin or plotly, not {report_viewer!r}")
     if pixel_size is not None and not 0 < pixel_size < float("inf"):
         raise HdrsffError(f"--pixel-size must be a positive number of micrometres, got {pixel_size}")
     if slices is not None and slices < MIN_SLICES:
@@ -129,7 +132,7 @@ def reconstruct(
         bar.update(task, description="writing")
         paths = pipeline.write_outputs(rec, out_dir, save_radiance=save_radiance, save_tonemapped=save_tonemapped,
                                        mesh=not no_mesh, mesh_format=mesh_format, pixel_size_um=pixel_size,
-                                       report=not no_report, x3p=x3p)
+                                       report=not no_report, x3p=x3p, report_viewer=report_viewer)
     if not quiet:
         s = rec.summary()["result"]
         out.print(

@@ -70,7 +70,7 @@ MESH_FACES = 2_000_000
 def write_outputs(rec, out_dir, *, save_radiance: bool = False,
                   save_tonemapped: bool = False, mesh: bool = True, mesh_format: str = "ply",
                   pixel_size_um: float | None = None, report: bool = True, x3p: bool = False,
-                  max_faces: int | None = MESH_FACES) -> dict[str, Path]:
+                  max_faces: int | None = MESH_FACES, report_viewer: str = "builtin") -> dict[str, Path]:
     """Write the reconstruction outputs of ``formats.md`` into ``out_dir``.
 
     Each file is written under a temporary name and renamed when complete, so an existing
@@ -80,7 +80,8 @@ def write_outputs(rec, out_dir, *, save_radiance: bool = False,
     (``tonemapped/slice_NNN.png``).  ``mesh`` writes ``surface.<mesh_format>`` (ply, stl or obj;
     x, y, z in micrometres with ``pixel_size_um`` per pixel, coloured by the all-in-focus image,
     background masked out), ``x3p`` writes ``surface.x3p`` (ISO 5436-2) and ``report`` the
-    self-contained ``report.html``.  ``pixel_size_um`` None: the stack's own (its metadata:
+    self-contained ``report.html`` (its plots drawn by ``report_viewer``: ``"builtin"`` or ``"plotly"``,
+    :data:`hdrsff.report.VIEWERS`).  ``pixel_size_um`` None: the stack's own (its metadata:
     :attr:`hdrsff.io.Stack.pixel_size_um`), else 1; ``params`` records it and where it came from.
     Returns the paths written.
     """
@@ -149,6 +150,7 @@ def write_outputs(rec, out_dir, *, save_radiance: bool = False,
                 pixel_size_um=pixel_size_um, response=None if hdr is None else hdr.response,
                 bracket=None if hdr is None else hdr.thumbnail,
                 exposures_s=None if hdr is None else hdr.exposures_s[rec.stack.reference_index],
+                viewer=report_viewer,
             )
             return page, summary, time.perf_counter() - t1
 

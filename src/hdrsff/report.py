@@ -1,8 +1,10 @@
 """The self-contained HTML report of a reconstruction (``report.html``, ``formats.md`` "Reconstruction outputs").
 
 :func:`write_report` writes one HTML file that opens offline: every picture is an inline base64 PNG
-(``cv2.imencode``), the plots are drawn by the plotly.js bundle of the installed ``plotly`` package,
-inlined once in the page (``plotly.offline.get_plotlyjs()``), and nothing is fetched from the network.
+(``cv2.imencode``), the plots are drawn by the built-in viewer (``report_viewer.js``, inlined, ~17 kB:
+the 3-D surface with WebGL, the line charts as SVG) or, with ``viewer="plotly"``, by the plotly.js
+bundle of the installed ``plotly`` package (``plotly.offline.get_plotlyjs()``, ~4.8 MB), and nothing is
+fetched from the network.
 The page shows, in order:
 
 1. a header: the input (number of slices, image size, z range and step, exposures), the result
@@ -11,9 +13,9 @@ The page shows, in order:
    and the all-in-focus image;
 3. the reliability map (dB, magma) with its colour bar and the reliability threshold when the
    parameters name one, and the specimen mask;
-4. an interactive 3-D surface (plotly ``Surface``, decimated by a stride, textured with the
+4. an interactive 3-D surface (a ``surface`` figure, decimated by a stride, textured with the
    all-in-focus grey), in true micrometres laterally, with a documented vertical exaggeration;
-5. the height profiles along the middle row and the middle column (plotly line chart, micrometres);
+5. the height profiles along the middle row and the middle column (line chart, micrometres);
 6. for HDR input, the camera response ``log2 exposure = g(z)/ln 2`` against the 8-bit value ``z``,
    per channel, and the thumbnails of one slice's exposure bracket;
 7. a table of every parameter and a table of the timings per stage.
@@ -45,9 +47,10 @@ Display choices (deliberate, all stated on the page):
   holding a NaN depth shows grey).  When the page would still be larger than ``max_bytes`` (20 MB),
   the picture side and the number of surface vertices are multiplied by 0.7 until it fits.
 
-Every embedded figure is a ``<script type="application/json" data-plot=ID>`` element holding the
-plotly figure; a small loader draws them and marks each plot ``data-rendered="1"`` (with its page
-bounding box in ``data-bbox``) once plotly has drawn it, which lets a headless browser check the page.
+Every embedded figure is a ``<script type="application/json" data-plot=ID>`` element holding a figure
+in plotly's format (``{data, layout}``, arrays as typed arrays), which both viewers draw; each plot is
+marked ``data-rendered="1"`` (with its page bounding box in ``data-bbox``) once drawn, which lets a
+headless browser check the page.
 """
 from __future__ import annotations
 
@@ -83,6 +86,9 @@ DEPTH_CMAP = "viridis"
 RELIABILITY_CMAP = "magma"
 #: The report must stay below this size (bytes): pictures and surface are shrunk until it does.
 MAX_BYTES = 20_000_000
+VIEWERS = ("builtin", "plotly")
+"""How the page draws its plots: ``"builtin"`` (``report_viewer.js``, ~17 kB: a WebGL height field and SVG
+line charts) or ``"plotly"`` (plotly.js inlined, ~4.8 MB: plotly's full interactive figures)."""
 
 _MAX_IMAGE_SIDE = 1280  # pictures larger than this (long side, pixels) are area-averaged down
 _ROBUST_PERCENTILES = (0.5, 99.5)
@@ -262,6 +268,9 @@ def _encode_png(a: np.ndarray) -> str:
 
 
 _PENDING: "contextvars.ContextVar[list | None]" = contextvars.ContextVar("hdrsff_report_png", default=None)
+_PLOTLY: "contextvars.ContextVar[bool]" = contextvars.ContextVar("hdrsff_report_plotly", default=False)
+"""Whether the page being rendered draws its plots with plotly.js (``viewer="plotly"``), which then
+also gets plotly's layout template."""
 
 
 def _png_uri(img: np.ndarray) -> str:
@@ -599,7 +608,7 @@ def _surface_figure(depth, grey, mask, s, pixel_size_um, zlim, z_exaggeration):
     az = max(e * relief / m, 0.02)
     fig = {
         "data": [dict(
-            type="surface", x=_typed(x), y=_typed(y), z=_typed(z), surfacecolor=_typed(tex), cmin=0, cmax=255,
+            type="surface", x=_typed(x), y=_typed(y), **_surface_z(z), surfacecolor=_typed(tex), cmin=0, cmax=255,
             colorscale=[[0.0, "rgb(0,0,0)"], [1.0, "rgb(255,255,255)"]], showscale=False,
             lighting=dict(ambient=0.8, diffuse=0.45, specular=0.05, roughness=0.9, fresnel=0.1),
             lightposition=dict(x=-5e4, y=-5e4, z=1e5),
@@ -607,7 +616,7 @@ def _surface_figure(depth, grey, mask, s, pixel_size_um, zlim, z_exaggeration):
             name="surface",
         )],
         "layout": dict(
-            template=_template(), margin=dict(l=0, r=0, t=36, b=0),
+            **_layout_template(), margin=dict(l=0, r=0, t=36, b=0),
             title=dict(text=f"vertical exaggeration ×{e:g}, stride {s} px "
                             f"({len(cols)} × {len(rows)} vertices)", x=0.02, font=dict(size=13)),
             scene=dict(
@@ -623,8 +632,32 @@ def _surface_figure(depth, grey, mask, s, pixel_size_um, zlim, z_exaggeration):
     return fig, info
 
 
+def _layout_template() -> dict:
+    """``{"template": plotly_white}`` for a page drawn by plotly.js; nothing for the built-in viewer."""
+    return {"template": _template()} if _PLOTLY.get() else {}
+
+
+Z_LEVELS = 65535
+"""The built-in viewer's heights: 16-bit levels over the surface's range (65535 = no depth), half the
+bytes of float32; the step is the relief / 65534 (0.6 nm for a 40 um relief)."""
+
+
+def _surface_z(z: np.ndarray) -> dict:
+    """The surface trace's heights: float32 (``z``) for plotly.js; for the built-in viewer 16-bit levels
+    (``z``, uint16) with ``zscale = [offset, step]`` (height = offset + level * step, NaN at
+    :data:`Z_LEVELS`)."""
+    if _PLOTLY.get():
+        return {"z": _typed(z)}
+    fin = np.isfinite(z)
+    lo, hi = (float(z[fin].min()), float(z[fin].max())) if fin.any() else (0.0, 0.0)
+    step = (hi - lo) / (Z_LEVELS - 1) if hi > lo else 1.0
+    q = np.full(z.shape, Z_LEVELS, np.uint16)
+    q[fin] = np.clip(np.rint((z[fin] - lo) / step), 0, Z_LEVELS - 1).astype(np.uint16)
+    return {"z": _typed(q), "zscale": [lo, step]}
+
+
 def _line_layout(**axes) -> dict:
-    return dict(template=_template(), margin=dict(l=60, r=16, t=20, b=46),
+    return dict(**_layout_template(), margin=dict(l=60, r=16, t=20, b=46),
                 legend=dict(orientation="h", y=1.08, x=0), **axes)
 
 
@@ -677,9 +710,25 @@ def _table(rows, head, cls="") -> str:
 def report_html(*, depth_um, all_in_focus, reliability=None, mask=None, z_um=None, params=None, timings=None,
                 summary=None, response=None, bracket=None, exposures_s=None, title="hdrsff reconstruction",
                 pixel_size_um=1.0, max_surface_points=250_000, z_exaggeration=None,
-                max_bytes=MAX_BYTES, template: bool = False) -> str:
+                max_bytes=MAX_BYTES, template: bool = False, viewer: str = "builtin") -> str:
     """The report page as a string (see :func:`write_report`, which writes it to a file).
-    ``template``: see :func:`report_template`."""
+    ``template``: see :func:`report_template`; ``viewer``: see :func:`write_report`."""
+    if viewer not in VIEWERS:
+        raise ValueError(f"viewer must be one of {', '.join(VIEWERS)}, not {viewer!r}")
+    token = _PLOTLY.set(viewer == "plotly")
+    try:
+        return _report_html(depth_um=depth_um, all_in_focus=all_in_focus, reliability=reliability, mask=mask,
+                            z_um=z_um, params=params, timings=timings, summary=summary, response=response,
+                            bracket=bracket, exposures_s=exposures_s, title=title, pixel_size_um=pixel_size_um,
+                            max_surface_points=max_surface_points, z_exaggeration=z_exaggeration,
+                            max_bytes=max_bytes, template=template)
+    finally:
+        _PLOTLY.reset(token)
+
+
+def _report_html(*, depth_um, all_in_focus, reliability, mask, z_um, params, timings, summary, response, bracket,
+                 exposures_s, title, pixel_size_um, max_surface_points, z_exaggeration, max_bytes,
+                 template: bool) -> str:
     depth = np.asarray(depth_um, np.float32)
     if depth.ndim != 2 or depth.size == 0:
         raise ValueError(f"depth_um must be a non-empty 2-D array, got shape {depth.shape}")
@@ -780,6 +829,13 @@ def write_page(path, page: str) -> Path:
 
 
 @functools.lru_cache(maxsize=1)
+def _viewer_js() -> str:
+    """The built-in viewer (``report_viewer.js``, ~17 kB), safe to inline in a ``<script>`` element."""
+    return (Path(__file__).with_name("report_viewer.js").read_text(encoding="utf-8")
+            .replace("</script", "<\\/script"))
+
+
+@functools.lru_cache(maxsize=1)
 def _plotly_js() -> str:
     """plotly.js (~4.8 MB), safe to inline in a ``<script>`` element; read once per process.
 
@@ -862,7 +918,7 @@ def _render(depth, aif, rel, msk, z_um, params, timings, summary, response, brac
         '<meta name="viewport" content="width=device-width, initial-scale=1">',
         f"<title>{html.escape(title)}</title>",
         f"<style>{_CSS}</style>",
-        "<script>" + _plotly_js() + "</script>",
+        *(["<script>" + _plotly_js() + "</script>"] if _PLOTLY.get() else []),
         "</head><body><main>",
         f"<h1>{html.escape(title)}</h1>",
         f'<p class="sub">hdrsff report &middot; generated {_dt.datetime.now().isoformat(timespec="seconds")} '
@@ -920,7 +976,7 @@ def _render(depth, aif, rel, msk, z_um, params, timings, summary, response, brac
               _table(prow, ["parameter", "value"], "params") if prow else '<p class="note">none given</p>',
               "</section>"]
     parts.append(_LATE)  # the timings and summary.json: report_html / finish_report put them in
-    parts += ["</main>", f"<script>{_LOADER}</script>", "</body></html>"]
+    parts += ["</main>", f"<script>{_LOADER if _PLOTLY.get() else _viewer_js()}</script>", "</body></html>"]
     return "\n".join(parts)
 
 
@@ -951,10 +1007,10 @@ def _late_sections(timings, summary) -> str:
 
 def write_report(path, *, depth_um, all_in_focus, reliability=None, mask=None, z_um=None, params=None, timings=None,
                  summary=None, response=None, bracket=None, exposures_s=None, title="hdrsff reconstruction",
-                 pixel_size_um=1.0, max_surface_points=250_000, z_exaggeration=None) -> Path:
+                 pixel_size_um=1.0, max_surface_points=250_000, z_exaggeration=None, viewer: str = "builtin") -> Path:
     """Write the self-contained HTML report of a reconstruction; returns the path written.
 
-    The file opens offline in any browser (no network access: plotly.js and every picture are
+    The file opens offline in any browser (no network access: the viewer and every picture are
     inlined) and stays below :data:`MAX_BYTES` (20 MB).  It is written atomically
     (:func:`hdrsff.io.atomic_path`): an existing report is replaced only once the new one is complete.
     The display choices (colour ranges, decimation, vertical exaggeration) are described in the
@@ -997,6 +1053,11 @@ def write_report(path, *, depth_um, all_in_focus, reliability=None, mask=None, z
         Largest number of vertices of the 3-D surface (the stride is :func:`surface_stride`).
     z_exaggeration : float, optional
         Vertical exaggeration of the 3-D view; ``None`` chooses it (:func:`auto_z_exaggeration`).
+    viewer : {"builtin", "plotly"}
+        What draws the plots (:data:`VIEWERS`): the built-in viewer (default; ``make demo``'s
+        512 x 384 page is then 1.7 MB, a 1024 x 768 one 4.0 MB, most of it the pictures) or plotly.js
+        inlined (~4.8 MB more, and float32 heights; plotly's hover read-outs, zoom boxes and image
+        export).
 
     Raises
     ------
@@ -1008,5 +1069,5 @@ def write_report(path, *, depth_um, all_in_focus, reliability=None, mask=None, z
     page = report_html(depth_um=depth_um, all_in_focus=all_in_focus, reliability=reliability, mask=mask,
                        z_um=z_um, params=params, timings=timings, summary=summary, response=response,
                        bracket=bracket, exposures_s=exposures_s, title=title, pixel_size_um=pixel_size_um,
-                       max_surface_points=max_surface_points, z_exaggeration=z_exaggeration)
+                       max_surface_points=max_surface_points, z_exaggeration=z_exaggeration, viewer=viewer)
     return write_page(path, page)
