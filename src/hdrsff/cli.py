@@ -262,6 +262,47 @@ def experiment(
 
 
 @app.command()
+def acquire(
+    config: str = typer.Option(..., "--config", help="Micro-Manager configuration: a .cfg file, demo (Micro-Manager's demo devices) or simulated:NAME[@WxH] (the simulator's specimen NAME under a Python camera and Z stage)."),
+    out_dir: Path = typer.Option(..., "--out", "-o", help="Folder for frames/, manifest.csv and acquisition.json."),
+    exposures: str = typer.Option(..., "--exposures", help="The bracket: comma-separated exposure times in milliseconds (as Micro-Manager sets them), e.g. 2,8,32."),
+    z: Optional[str] = typer.Option(None, "--z", help="z positions START:STOP:STEP in micrometres (both ends included), e.g. -10:10:2."),
+    z_range: Optional[float] = typer.Option(None, "--z-range", help="Instead of --z: a z range in micrometres centred on the stage's current position."),
+    z_step: Optional[float] = typer.Option(None, "--z-step", help="With --z-range: the z step in micrometres."),
+    settle_ms: float = typer.Option(0.0, "--settle-ms", help="Wait after each stage move, milliseconds."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an acquisition already in --out."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+):
+    """Capture a focal stack with an exposure bracket at every z through Micro-Manager (pymmcore-plus)."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from .acquire import capture, open_core, z_plan
+
+    try:
+        times = [float(v) for v in exposures.split(",") if v.strip()]
+    except ValueError:
+        raise HdrsffError(f"--exposures {exposures!r}: expected comma-separated milliseconds, e.g. 2,8,32") from None
+    if not 0 <= settle_ms < float("inf"):
+        raise HdrsffError(f"--settle-ms must be a non-negative number of milliseconds, got {settle_ms}")
+    if z is not None and (z_range is not None or z_step is not None):
+        raise HdrsffError("give either --z or --z-range with --z-step, not both")
+    if z is not None:
+        plan = z_plan(z)  # checked before the devices load (seconds)
+    core = open_core(config)
+    if z is None:
+        focus = core.getFocusDevice()
+        plan = z_plan(z_range_um=z_range, z_step_um=z_step, current_um=float(core.getPosition(focus)) if focus else 0.0)
+    with Progress(TextColumn("[bold]capturing"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  console=err, transient=True, disable=quiet or not err.is_terminal) as bar:
+        task = bar.add_task("capture", total=len(plan) * len(times))
+        manifest = capture(core, plan, times, out_dir, config=config, settle_s=settle_ms / 1000.0,
+                           overwrite=overwrite, progress=lambda done, total: bar.update(task, completed=done))
+    if not quiet:
+        out.print(f"{len(plan) * len(times)} frames at {len(plan)} z positions ({plan[0]:g} .. {plan[-1]:g} um) "
+                  f"x {len(times)} exposures -> {manifest}")
+
+
+@app.command()
 def calibrate(
     stack: Path = typer.Argument(..., help="CSV manifest (or folder) with exposure brackets."),
     out_csv: Path = typer.Option(..., "--out", "-o", help="Response CSV to write (a PNG plot goes beside it)."),

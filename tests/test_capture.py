@@ -1,0 +1,120 @@
+"""hdrsff acquire: a z x exposure capture through Micro-Manager (pymmcore-plus) on the demo devices and
+on the simulated specimen microscope; every capture runs in a subprocess (Micro-Manager's teardown can
+take the interpreter down) and the test asserts on the files it wrote."""
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+pytest.importorskip("pymmcore_plus")
+pytest.importorskip("mm_test_adapters")
+
+CLI = [sys.executable, "-m", "hdrsff"]
+
+
+def _run(args, **kw):
+    return subprocess.run(CLI + [str(a) for a in args], capture_output=True, text=True, timeout=300, **kw)
+
+
+def _manifest(path):
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_demo_config_writes_33_frames_that_reconstruct_reads(tmp_path):
+    out = tmp_path / "acq"
+    p = _run(["acquire", "--config", "demo", "--z", "-10:10:2", "--exposures", "5,20,80", "--out", out, "-q"])
+    assert p.returncode == 0, p.stderr
+    rows = _manifest(out / "manifest.csv")
+    assert len(rows) == 33 and len(list((out / "frames").glob("*.tif"))) == 33
+    info = json.loads((out / "acquisition.json").read_text())
+    assert info["complete"] and info["camera"] == "Camera" and info["focus"] == "Z" and info["bit_depth"] == 16
+    # the manifest's z is the stage's read-back, recorded per frame; the exposure the camera reports (s)
+    assert [float(r["z_um"]) for r in rows] == pytest.approx([f["z_um"] for f in info["frames"]], abs=1e-5)
+    assert sorted({float(r["z_um"]) for r in rows}) == pytest.approx(list(np.arange(-10, 11, 2.0)), abs=0.05)
+    assert [float(r["exposure_s"]) for r in rows[:3]] == pytest.approx([0.005, 0.02, 0.08])
+    i = _run(["info", out / "manifest.csv"])
+    assert i.returncode == 0 and json.loads(i.stdout)["n_frames"] == 33
+    r = _run(["reconstruct", out / "manifest.csv", "--out", tmp_path / "rec", "-q", "--no-mesh", "--no-report"])
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "rec" / "depth.tiff").is_file()
+    # an acquisition already there is not overwritten
+    again = _run(["acquire", "--config", "demo", "--z", "-1:1:1", "--exposures", "5", "--out", out, "-q"])
+    assert again.returncode != 0 and "already there" in again.stderr and "Traceback" not in again.stderr
+    assert len(_manifest(out / "manifest.csv")) == 33
+
+
+_COMPARE = textwrap.dedent('''
+    import json, sys, warnings
+    import numpy as np
+    warnings.simplefilter("ignore")
+    from hdrsff.acquire import capture, open_core
+    from hdrsff.pipeline import reconstruct
+    from hdrsff.simulate import DEFAULT_EXPOSURES_S, simulate, write_acquisition
+    spec, out = sys.argv[1], sys.argv[2]
+    acq = simulate(spec, height=192, width=256, n_slices=14)
+    sim = reconstruct(write_acquisition(acq, out + "/sim") / "manifest.csv")
+    core = open_core("simulated:" + spec + "@256x192")
+    man = capture(core, list(acq.z_um), [t * 1000 for t in DEFAULT_EXPOSURES_S], out + "/acq", config="simulated")
+    got = reconstruct(man)
+    step = float(np.mean(np.diff(acq.z_um)))
+    rmse = lambda r: float(np.sqrt(np.mean(((r.depth - acq.specimen.height_um)[acq.mask] / step) ** 2)))
+    assert np.array_equal(core.hdrsff_microscope.specimen.height_um, acq.specimen.height_um)
+    print(json.dumps({"simulate": rmse(sim), "acquire": rmse(got)}))
+''')
+
+
+@pytest.mark.parametrize("spec", ["screw", "chip"])
+def test_simulated_microscope_capture_reconstructs_as_the_simulator(tmp_path, spec):
+    """The same specimen, z positions and bracket: the captured stack's depth RMSE is within 5 % of
+    `simulate` + `reconstruct` (the frames differ by their noise draws only)."""
+    p = subprocess.run([sys.executable, "-c", _COMPARE, spec, str(tmp_path)], capture_output=True, text=True,
+                       timeout=300)
+    assert p.returncode == 0, p.stderr[-3000:]
+    got = json.loads(p.stdout.strip().splitlines()[-1])
+    assert got["acquire"] <= 1.05 * got["simulate"], got
+
+
+_LAG = textwrap.dedent('''
+    import sys
+    from hdrsff.acquire import capture, open_core
+    from hdrsff.errors import HdrsffError
+    core = open_core("simulated:dome@64x48")
+    dev = core.hdrsff_stage
+    real = dev.set_position_um
+    dev.set_position_um = lambda v: real(min(v, 20.0))  # a stage that stops at 20 um
+    try:
+        capture(core, [0.0, 10.0, 20.0, 30.0, 40.0], [1, 4], sys.argv[1])
+    except HdrsffError as e:
+        print("ERROR", e)
+''')
+
+
+def test_a_stage_that_does_not_reach_its_target_stops_the_capture_and_keeps_the_brackets(tmp_path):
+    p = subprocess.run([sys.executable, "-c", _LAG, str(tmp_path / "acq")], capture_output=True, text=True,
+                       timeout=120)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert "ERROR Z: the stage did not reach z = 30 um (it reports 20 um)" in p.stdout
+    rows = _manifest(tmp_path / "acq" / "manifest.csv")
+    assert len(rows) == 6 and sorted({float(r["z_um"]) for r in rows}) == [0.0, 10.0, 20.0]  # complete brackets
+    info = json.loads((tmp_path / "acq" / "acquisition.json").read_text())
+    assert info["complete"] is False and len(info["frames"]) == 6
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--config", "/no/such.cfg", "--z", "0:2:1"], "/no/such.cfg: no such Micro-Manager configuration file"),
+    (["--config", "simulated:nothing", "--z", "0:2:1"], "no simulated specimen 'nothing'"),
+    (["--config", "demo", "--z", "0:2:0"], "STEP must be non-zero"),
+    (["--config", "demo", "--z", "0:1:1"], "at least 3"),
+])
+def test_bad_input_is_one_line_and_a_nonzero_exit(tmp_path, args, message):
+    p = _run(["acquire", *args, "--exposures", "5", "--out", tmp_path / "acq", "-q"])
+    assert p.returncode != 0
+    assert message in p.stderr and "Traceback" not in p.stderr
+    assert len(p.stderr.strip().splitlines()) == 1
