@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test bench validate clean setup bytecode
+.PHONY: demo demo-acquire test bench validate clean setup bytecode
 
 setup: $(STAMP)
 
@@ -21,6 +21,12 @@ bytecode: $(STAMP)
 
 demo: bytecode
 	$(PY) -m hdrsff.demo --out demo-out
+
+# a capture through Micro-Manager on the simulated microscope (the screw), reconstructed as it captures
+demo-acquire: bytecode
+	rm -rf demo-acquire
+	$(PY) -m hdrsff acquire --config simulated:screw --z -0.8:360.3:27.78 --exposures 0.625,2.5,10,40,160 \
+		--out demo-acquire --reconstruct
 
 test: bytecode
 	$(PY) -m pytest -q -n 2 tests
@@ -40,4 +46,4 @@ validate: bytecode
 	@cat docs/validation.md
 
 clean:
-	rm -rf $(VENV) demo-out validation-out .pytest_cache
+	rm -rf $(VENV) demo-out demo-acquire validation-out .pytest_cache

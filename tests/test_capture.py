@@ -118,3 +118,108 @@ def test_bad_input_is_one_line_and_a_nonzero_exit(tmp_path, args, message):
     assert p.returncode != 0
     assert message in p.stderr and "Traceback" not in p.stderr
     assert len(p.stderr.strip().splitlines()) == 1
+
+
+_INTERRUPT = textwrap.dedent('''
+    import csv, json, sys
+    from hdrsff.acquire import capture, open_core
+    out = sys.argv[1]
+    plan, ex = [0.0, 5.0, 10.0, 15.0, 20.0], [1, 4, 16]
+
+    def rows(d):
+        with open(d + "/manifest.csv", newline="") as fh:
+            return [tuple(r.values()) for r in csv.DictReader(fh)]
+
+    capture(open_core("simulated:dome@64x48"), plan, ex, out + "/whole")
+
+    def stop_at_7(done, total):  # Ctrl-C in the middle of the third bracket
+        if done == 7:
+            raise KeyboardInterrupt
+    try:
+        capture(open_core("simulated:dome@64x48"), plan, ex, out + "/cut", progress=stop_at_7)
+    except KeyboardInterrupt:
+        pass
+    cut = rows(out + "/cut")
+    info = json.loads(open(out + "/cut/acquisition.json").read())
+    capture(open_core("simulated:dome@64x48"), plan, ex, out + "/cut", resume=True)
+    done = json.loads(open(out + "/cut/acquisition.json").read())
+    print(json.dumps({"cut": len(cut), "complete_after_cut": info["complete"], "same": rows(out + "/cut") == rows(out + "/whole"),
+                      "complete": done["complete"], "frames": len(done["frames"])}))
+''')
+
+
+def test_an_interrupted_capture_resumes_to_the_manifest_of_an_uninterrupted_one(tmp_path):
+    p = subprocess.run([sys.executable, "-c", _INTERRUPT, str(tmp_path)], capture_output=True, text=True,
+                       timeout=120)
+    assert p.returncode == 0, p.stderr[-3000:]
+    got = json.loads(p.stdout.strip().splitlines()[-1])
+    assert got == {"cut": 6, "complete_after_cut": False, "same": True, "complete": True, "frames": 15}
+
+
+def test_ctrl_c_stops_cleanly_and_resume_finishes(tmp_path):
+    import signal
+    import time
+
+    args = ["acquire", "--config", "simulated:dome@64x48", "--z", "0:90:10", "--exposures", "1,4",
+            "--settle-ms", "150", "-q"]
+    proc = subprocess.Popen(CLI + args + ["--out", str(tmp_path / "cut")], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    man = tmp_path / "cut" / "manifest.csv"
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 60:  # until two brackets are in the manifest
+        if man.exists() and len(_manifest(man)) >= 4:
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 130, stderr
+    assert "--resume continues" in stderr and "Traceback" not in stderr and len(stderr.strip().splitlines()) == 1
+    n = len(_manifest(man))
+    assert 4 <= n < 20 and n % 2 == 0  # whole brackets only
+    again = _run(args + ["--out", tmp_path / "cut", "--resume"])
+    assert again.returncode == 0, again.stderr
+    whole = _run(args + ["--out", tmp_path / "whole"])
+    assert whole.returncode == 0, whole.stderr
+    assert _manifest(man) == _manifest(tmp_path / "whole" / "manifest.csv")
+    assert json.loads((tmp_path / "cut" / "acquisition.json").read_text())["complete"] is True
+
+
+def test_reconstruct_while_capturing(tmp_path):
+    """--reconstruct: the reconstruction follows the manifest as the brackets complete and writes its
+    outputs when the stage stops; on the simulated chip its depth is within 5 % of simulate +
+    reconstruct of the same specimen, z positions and bracket."""
+    code = textwrap.dedent('''
+        import json, subprocess, sys, warnings
+        import numpy as np, tifffile
+        warnings.simplefilter("ignore")
+        from hdrsff.pipeline import reconstruct
+        from hdrsff.simulate import DEFAULT_EXPOSURES_S, simulate, write_acquisition
+        out = sys.argv[1]
+        acq = simulate("chip", height=192, width=256, n_slices=14)
+        sim = reconstruct(write_acquisition(acq, out + "/sim") / "manifest.csv")
+        z = acq.z_um
+        p = subprocess.run([sys.executable, "-m", "hdrsff", "acquire", "--config", "simulated:chip@256x192",
+                            "--z", f"{z[0]}:{z[-1]}:{(z[-1] - z[0]) / 13}", "--exposures",
+                            ",".join(str(t * 1000) for t in DEFAULT_EXPOSURES_S), "--out", out + "/acq",
+                            "--reconstruct"], capture_output=True, text=True)
+        assert p.returncode == 0, p.stderr
+        depth = tifffile.imread(out + "/acq/reconstruction/depth.tiff")
+        step = float(np.mean(np.diff(z)))
+        rmse = lambda d: float(np.sqrt(np.mean(((d - acq.specimen.height_um)[acq.mask] / step) ** 2)))
+        print(json.dumps({"simulate": rmse(sim.depth), "acquire": rmse(depth), "stdout": p.stdout}))
+    ''')
+    p = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-3000:]
+    got = json.loads(p.stdout.strip().splitlines()[-1])
+    assert "after the last frame" in got["stdout"]
+    assert got["acquire"] <= 1.05 * got["simulate"], got
+
+
+def test_z_plan():
+    from hdrsff.acquire import z_plan
+
+    assert z_plan("-10:10:2") == [float(v) for v in range(-10, 11, 2)]
+    assert z_plan("10:-10:-5") == [10.0, 5.0, 0.0, -5.0, -10.0]
+    assert len(z_plan("-0.8:360.3:27.78")) == 14  # STOP within 1 % of a step of the grid counts
+    assert z_plan("0:1:0.4") == [0.0, 0.4, 0.8]
+    assert z_plan(z_range_um=4.0, z_step_um=1.0, current_um=100.0) == [98.0, 99.0, 100.0, 101.0, 102.0]

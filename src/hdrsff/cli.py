@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import os
 import sys
+import time
 from pathlib import Path
 from typing import Optional
 
@@ -271,6 +272,8 @@ def acquire(
     z_step: Optional[float] = typer.Option(None, "--z-step", help="With --z-range: the z step in micrometres."),
     settle_ms: float = typer.Option(0.0, "--settle-ms", help="Wait after each stage move, milliseconds."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an acquisition already in --out."),
+    resume: bool = typer.Option(False, "--resume", help="Continue the interrupted acquisition in --out (the same --z and --exposures) after its last complete bracket."),
+    reconstruct: bool = typer.Option(False, "--reconstruct", help="Reconstruct while capturing: the streaming reconstruction takes each slice as its bracket completes and writes OUT/reconstruction/ (the outputs of hdrsff reconstruct --stream) when the stage stops."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ):
     """Capture a focal stack with an exposure bracket at every z through Micro-Manager (pymmcore-plus)."""
@@ -292,14 +295,73 @@ def acquire(
     if z is None:
         focus = core.getFocusDevice()
         plan = z_plan(z_range_um=z_range, z_step_um=z_step, current_um=float(core.getPosition(focus)) if focus else 0.0)
-    with Progress(TextColumn("[bold]capturing"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                  console=err, transient=True, disable=quiet or not err.is_terminal) as bar:
-        task = bar.add_task("capture", total=len(plan) * len(times))
-        manifest = capture(core, plan, times, out_dir, config=config, settle_s=settle_ms / 1000.0,
-                           overwrite=overwrite, progress=lambda done, total: bar.update(task, completed=done))
+    if reconstruct and resume:
+        raise HdrsffError("--reconstruct follows a capture from its start: reconstruct a resumed one afterwards "
+                          "(hdrsff reconstruct OUT/manifest.csv)")
+    recon = _FollowReconstruction(out_dir / "reconstruction", len(plan)) if reconstruct else None
+    done = [0]
+    try:
+        with Progress(TextColumn("[bold]capturing"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                      console=err, transient=True, disable=quiet or not err.is_terminal) as bar:
+            task = bar.add_task("capture", total=len(plan) * len(times))
+
+            def progress(n, total):
+                done[0] = n
+                bar.update(task, completed=n)
+
+            manifest = capture(core, plan, times, out_dir, config=config, settle_s=settle_ms / 1000.0,
+                               overwrite=overwrite, resume=resume, progress=progress,
+                               started=None if recon is None else recon.start)
+    except KeyboardInterrupt:
+        n = done[0] // len(times)
+        err.print(escape(f"interrupted: {n} of {len(plan)} z positions captured, their brackets in "
+                         f"{out_dir / 'manifest.csv'}; --resume continues"), soft_wrap=True)
+        raise typer.Exit(130) from None
+    t_last = time.time()
     if not quiet:
-        out.print(f"{len(plan) * len(times)} frames at {len(plan)} z positions ({plan[0]:g} .. {plan[-1]:g} um) "
-                  f"x {len(times)} exposures -> {manifest}")
+        out.print(escape(f"{len(plan) * len(times)} frames at {len(plan)} z positions ({plan[0]:g} .. {plan[-1]:g} um) "
+                         f"x {len(times)} exposures -> {manifest}"), soft_wrap=True)
+    if recon is not None:
+        paths = recon.finish()
+        if not quiet:
+            out.print(escape(f"reconstruction -> {paths['depth'].parent} (depth.tiff written "
+                             f"{paths['depth'].stat().st_mtime - t_last:.2f} s after the last frame, all outputs "
+                             f"{time.time() - t_last:.2f} s)"), soft_wrap=True)
+
+
+class _FollowReconstruction:
+    """``acquire --reconstruct``: the streaming reconstruction of the manifest as the capture writes it
+    (:func:`hdrsff.stream.follow`), on a thread of its own, then its outputs."""
+
+    def __init__(self, out_dir: Path, n_slices: int):
+        self.out_dir, self.n, self.thread, self.result, self.error = out_dir, n_slices, None, None, None
+
+    def start(self, manifest: Path) -> None:
+        import threading
+
+        def work():
+            try:
+                from . import stream as streams
+                from .options import ReconstructOptions
+
+                # the batch depth estimator on the kept focus maps: the accuracy of hdrsff reconstruct
+                opts = ReconstructOptions(stream_depth="batch")
+                opts.checked_stream()
+                src = streams.follow(manifest, slices=self.n, timeout_s=30.0)
+                self.result = streams.reconstruct_stream(src, opts, source=manifest)
+            except BaseException as e:  # noqa: BLE001 - reported by finish()
+                self.error = e
+
+        self.thread = threading.Thread(target=work, name="hdrsff-follow", daemon=True)
+        self.thread.start()
+
+    def finish(self):
+        from . import pipeline
+
+        self.thread.join()
+        if self.error is not None:
+            raise self.error
+        return pipeline.write_outputs(self.result, self.out_dir)
 
 
 @app.command()
@@ -521,7 +583,9 @@ def main(argv=None):
     # a warning prints as one line, "Category: message", without the source line Python adds
     warnings.formatwarning = lambda message, category, *_, **__: f"{category.__name__}: {message}\n"
     try:
-        app(args=argv, standalone_mode=False)
+        rc = app(args=argv, standalone_mode=False)  # a command's typer.Exit(code) comes back as its code
+        if isinstance(rc, int) and rc:
+            sys.exit(rc)
     except HdrsffError as e:
         err.print(f"[bold red]error:[/] {escape(str(e))}", soft_wrap=True)
         sys.exit(2)

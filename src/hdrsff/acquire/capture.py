@@ -35,7 +35,8 @@ Z_TOLERANCE_UM = 0.05
 
 def z_plan(spec: str | None = None, *, z_range_um: float | None = None, z_step_um: float | None = None,
            current_um: float | None = None) -> list[float]:
-    """The z positions (um) of ``START:STOP:STEP`` (both ends included where STOP lies on the grid), or
+    """The z positions (um) of ``START:STOP:STEP`` (``START + k STEP``, STOP included where it lies within 1 %
+    of a step of the grid), or
     of ``z_range_um`` / ``z_step_um`` centred on ``current_um``."""
     if spec is not None:
         try:
@@ -44,7 +45,7 @@ def z_plan(spec: str | None = None, *, z_range_um: float | None = None, z_step_u
             raise HdrsffError(f"--z {spec!r}: expected START:STOP:STEP in micrometres, e.g. -10:10:2") from None
         if not (np.isfinite([a, b, s]).all() and s != 0 and (b - a) / s >= 0):
             raise HdrsffError(f"--z {spec!r}: STEP must be non-zero and go from START towards STOP")
-        n = int(np.floor((b - a) / s + 1e-9)) + 1
+        n = int(np.floor((b - a) / s + 0.01)) + 1  # STOP counts when within 1 % of a step of the grid
     else:
         if z_range_um is None or z_step_um is None:
             raise HdrsffError("give --z START:STOP:STEP, or --z-range and --z-step")
@@ -74,23 +75,50 @@ def _prop(core, dev, name):
         return None
 
 
+def _resumed(out: Path, z_um, exposures_ms) -> tuple[int, list]:
+    """``(complete brackets, their frame records)`` of the interrupted acquisition in ``out``, whose
+    plan must be the one given."""
+    manifest, meta = out / "manifest.csv", out / "acquisition.json"
+    try:
+        info = json.loads(meta.read_text())
+        with open(manifest, newline="") as fh:
+            rows = list(csv.DictReader(fh))
+    except (OSError, ValueError) as e:
+        raise HdrsffError(f"{out}: nothing to resume ({e.__class__.__name__}: {e})") from None
+    if [round(float(z), 6) for z in info.get("z_targets_um", [])] != [round(z, 6) for z in z_um] or \
+            [float(e) for e in info.get("exposures_ms", [])] != exposures_ms:
+        raise HdrsffError(f"{meta}: the acquisition there has another plan (z or exposures); resume it with its own")
+    n = len(rows) // len(exposures_ms)
+    if len(rows) != n * len(exposures_ms):
+        raise HdrsffError(f"{manifest}: {len(rows)} rows are not whole brackets of {len(exposures_ms)}")
+    return n, list(info.get("frames", []))[:len(rows)]
+
+
 def capture(core, z_um, exposures_ms, out_dir, *, config: str = "", settle_s: float = 0.0,
-            overwrite: bool = False, progress: Callable[[int, int], None] | None = None) -> Path:
+            overwrite: bool = False, resume: bool = False, progress: Callable[[int, int], None] | None = None,
+            started: Callable[[Path], None] | None = None) -> Path:
     """Capture the bracket ``exposures_ms`` (milliseconds) at every z of ``z_um`` (micrometres) with
     ``core`` (:func:`hdrsff.acquire.open_core`) into ``out_dir``; returns the manifest's path.
 
     ``settle_s``: wait after each stage move.  ``overwrite``: replace an acquisition already in
-    ``out_dir`` (refused otherwise: nothing a user has is overwritten).  ``progress(done, total)``
-    after each frame.  A stage that does not reach its target (:data:`Z_TOLERANCE_UM`), a camera
-    that fails to snap or a file that cannot be written stop the capture with one
-    :class:`~hdrsff.errors.HdrsffError`; the brackets completed so far stay in the manifest.
+    ``out_dir`` (refused otherwise: nothing a user has is overwritten).  ``resume``: continue the
+    interrupted acquisition in ``out_dir`` (same plan) after its last complete bracket.
+    ``progress(done, total)`` after each frame; ``started(manifest)`` once the manifest exists (a
+    reader can follow it from then on).  A stage that does not reach its target
+    (:data:`Z_TOLERANCE_UM`), a camera that fails to snap or a file that cannot be written stop the
+    capture with one :class:`~hdrsff.errors.HdrsffError`, and an interrupt (Ctrl-C) stops it too; the
+    brackets completed so far stay in the manifest, and ``acquisition.json`` says ``"complete": false``.
     """
     z_um = [float(z) for z in z_um]
     exposures_ms = _exposures_ms(exposures_ms)
     out = Path(out_dir)
     manifest = out / "manifest.csv"
-    if manifest.exists() and not overwrite:
-        raise HdrsffError(f"{manifest}: an acquisition is already there (choose another --out, or --overwrite)")
+    if resume and overwrite:
+        raise HdrsffError("give either resume or overwrite, not both")
+    if manifest.exists() and not (overwrite or resume):
+        raise HdrsffError(f"{manifest}: an acquisition is already there (choose another --out, --resume or "
+                          f"--overwrite)")
+    first, kept = _resumed(out, z_um, exposures_ms) if resume else (0, [])
     cam, focus = core.getCameraDevice(), core.getFocusDevice()
     if not cam:
         raise HdrsffError(f"{config or 'configuration'}: no camera device is set")
@@ -112,15 +140,24 @@ def capture(core, z_um, exposures_ms, out_dir, *, config: str = "", settle_s: fl
         "binning": _prop(core, cam, "Binning"), "bit_depth": int(core.getImageBitDepth()),
         "image_size": [int(core.getImageWidth()), int(core.getImageHeight())],
         "z_targets_um": z_um, "exposures_ms": exposures_ms, "settle_s": float(settle_s),
-        "started": _dt.datetime.now().isoformat(timespec="milliseconds"), "frames": [],
+        "started": _dt.datetime.now().isoformat(timespec="milliseconds"), "frames": kept,
     }
-    total, done = len(z_um) * len(exposures_ms), 0
-    with open(manifest, "w", newline="") as fh:
+    if resume:
+        info["resumed_at_z_index"] = first
+    total, done = len(z_um) * len(exposures_ms), first * len(exposures_ms)
+    with open(manifest, "a" if resume else "w", newline="") as fh:
         w = csv.writer(fh)
-        w.writerow(["file", "z_um", "exposure_s"])
+        if not resume:
+            w.writerow(["file", "z_um", "exposure_s"])
         fh.flush()
+        info["complete"] = False
+        _write_json(out / "acquisition.json", info)  # the plan is on disk before the first frame: resumable
+        if started is not None:
+            started(manifest)
         try:
             for k, z in enumerate(z_um):
+                if k < first:
+                    continue
                 try:
                     core.setPosition(focus, z)
                     core.waitForDevice(focus)
@@ -155,6 +192,7 @@ def capture(core, z_um, exposures_ms, out_dir, *, config: str = "", settle_s: fl
                 w.writerows(rows)  # a z's rows once its whole bracket is on disk
                 fh.flush()
                 os.fsync(fh.fileno())
+                _write_json(out / "acquisition.json", info)
         finally:
             info["finished"] = _dt.datetime.now().isoformat(timespec="milliseconds")
             info["complete"] = done == total
