@@ -223,3 +223,53 @@ def test_z_plan():
     assert len(z_plan("-0.8:360.3:27.78")) == 14  # STOP within 1 % of a step of the grid counts
     assert z_plan("0:1:0.4") == [0.0, 0.4, 0.8]
     assert z_plan(z_range_um=4.0, z_step_um=1.0, current_um=100.0) == [98.0, 99.0, 100.0, 101.0, 102.0]
+
+
+_BRACKETS = textwrap.dedent('''
+    import json, sys, warnings
+    import numpy as np
+    warnings.simplefilter("ignore")
+    from hdrsff.acquire import auto_bracket, capture, open_core
+    from hdrsff.pipeline import reconstruct
+    out = sys.argv[1]
+    core = open_core("simulated:chip@256x192")
+    mic = core.hdrsff_microscope
+    lo, hi = mic.z_range_um
+    z = list(np.round(np.linspace(lo, hi, 14), 3))
+    step, h, m = z[1] - z[0], mic.specimen.height_um, mic.specimen.mask
+
+    def rmse(ex, tag):
+        r = reconstruct(capture(core, z, ex, out + "/" + tag))
+        return float(np.sqrt(np.mean(((r.depth - h)[m] / step) ** 2)))
+
+    auto, rec = auto_bracket(core, z[len(z) // 2])
+    fixed = {sh: rmse([0.625 * 4 ** k * 2.0 ** sh for k in range(5)], f"f{sh}") for sh in (-2, -1, 0, 1, 2)}
+    print(json.dumps({"auto": rmse(auto, "auto"), "n": len(auto), "fixed": fixed}))
+''')
+
+
+def test_auto_bracket_on_the_chip_is_within_10_percent_of_the_best_fixed_5_exposure_bracket(tmp_path):
+    """Fixed 5-exposure brackets 2 stops apart, placed from 2 stops shorter to 2 stops longer than the
+    simulator's default: the auto bracket's depth RMSE is within 10 % of the best, with no more frames."""
+    p = subprocess.run([sys.executable, "-c", _BRACKETS, str(tmp_path)], capture_output=True, text=True,
+                       timeout=300)
+    assert p.returncode == 0, p.stderr[-3000:]
+    got = json.loads(p.stdout.strip().splitlines()[-1])
+    assert got["n"] <= 5
+    assert got["auto"] <= 1.10 * min(got["fixed"].values()), got
+
+
+def test_calibrate_from_a_live_bracket(tmp_path):
+    """hdrsff calibrate --config: a bracket snapped on the simulated microscope (the auto bracket at the
+    stage's z) gives the camera's response within 0.03 stops RMS over the values 32..250 (measured
+    0.019); a 16-bit camera needs none and is told so in one line."""
+    from hdrsff.response import Response
+    from hdrsff.simulate.camera import Camera, response_error_stops
+
+    p = _run(["calibrate", "--config", "simulated:chip", "--out", tmp_path / "response.csv"])
+    assert p.returncode == 0, p.stderr
+    resp = Response.from_csv(tmp_path / "response.csv")
+    err = response_error_stops(resp.lut().astype(np.float64), Camera(), codes=np.arange(32, 251))
+    assert err <= 0.03, err
+    d = _run(["calibrate", "--config", "demo", "--out", tmp_path / "r16.csv"])
+    assert d.returncode == 2 and "16-bit" in d.stderr and len(d.stderr.strip().splitlines()) == 1

@@ -266,7 +266,8 @@ def experiment(
 def acquire(
     config: str = typer.Option(..., "--config", help="Micro-Manager configuration: a .cfg file, demo (Micro-Manager's demo devices) or simulated:NAME[@WxH] (the simulator's specimen NAME under a Python camera and Z stage)."),
     out_dir: Path = typer.Option(..., "--out", "-o", help="Folder for frames/, manifest.csv and acquisition.json."),
-    exposures: str = typer.Option(..., "--exposures", help="The bracket: comma-separated exposure times in milliseconds (as Micro-Manager sets them), e.g. 2,8,32."),
+    exposures: Optional[str] = typer.Option(None, "--exposures", help="The bracket: comma-separated exposure times in milliseconds (as Micro-Manager sets them), e.g. 2,8,32."),
+    auto_bracket: bool = typer.Option(False, "--auto-bracket", help="Instead of --exposures: a quick sweep at the middle z picks the bracket (2 stops apart, from the longest exposure that does not clip to the last that still brings pixels into range); printed and recorded in acquisition.json."),
     z: Optional[str] = typer.Option(None, "--z", help="z positions START:STOP:STEP in micrometres (both ends included), e.g. -10:10:2."),
     z_range: Optional[float] = typer.Option(None, "--z-range", help="Instead of --z: a z range in micrometres centred on the stage's current position."),
     z_step: Optional[float] = typer.Option(None, "--z-step", help="With --z-range: the z step in micrometres."),
@@ -281,10 +282,15 @@ def acquire(
 
     from .acquire import capture, open_core, z_plan
 
-    try:
-        times = [float(v) for v in exposures.split(",") if v.strip()]
-    except ValueError:
-        raise HdrsffError(f"--exposures {exposures!r}: expected comma-separated milliseconds, e.g. 2,8,32") from None
+    if (exposures is None) == (not auto_bracket):
+        raise HdrsffError("give either --exposures MS,... or --auto-bracket")
+    times = None
+    if exposures is not None:
+        try:
+            times = [float(v) for v in exposures.split(",") if v.strip()]
+        except ValueError:
+            raise HdrsffError(f"--exposures {exposures!r}: expected comma-separated milliseconds, e.g. 2,8,32") \
+                from None
     if not 0 <= settle_ms < float("inf"):
         raise HdrsffError(f"--settle-ms must be a non-negative number of milliseconds, got {settle_ms}")
     if z is not None and (z_range is not None or z_step is not None):
@@ -295,6 +301,17 @@ def acquire(
     if z is None:
         focus = core.getFocusDevice()
         plan = z_plan(z_range_um=z_range, z_step_um=z_step, current_um=float(core.getPosition(focus)) if focus else 0.0)
+    chosen = None
+    if auto_bracket:
+        from .acquire.bracket import auto_bracket as choose_bracket
+
+        if resume:
+            raise HdrsffError("--resume continues with the acquisition's own bracket: give its --exposures")
+        times, chosen = choose_bracket(core, plan[len(plan) // 2])
+        if not quiet:
+            out.print(escape(f"auto bracket at z = {plan[len(plan) // 2]:g} um: "
+                             f"{', '.join(f'{t:g}' for t in times)} ms ({100 * chosen['covered']:.1f} % of the "
+                             f"pixels in range)"), soft_wrap=True)
     if reconstruct and resume:
         raise HdrsffError("--reconstruct follows a capture from its start: reconstruct a resumed one afterwards "
                           "(hdrsff reconstruct OUT/manifest.csv)")
@@ -311,7 +328,7 @@ def acquire(
 
             manifest = capture(core, plan, times, out_dir, config=config, settle_s=settle_ms / 1000.0,
                                overwrite=overwrite, resume=resume, progress=progress,
-                               started=None if recon is None else recon.start)
+                               started=None if recon is None else recon.start, extra={"auto_bracket": chosen})
     except KeyboardInterrupt:
         n = done[0] // len(times)
         err.print(escape(f"interrupted: {n} of {len(plan)} z positions captured, their brackets in "
@@ -366,20 +383,36 @@ class _FollowReconstruction:
 
 @app.command()
 def calibrate(
-    stack: Path = typer.Argument(..., help="CSV manifest (or folder) with exposure brackets."),
+    stack: Optional[Path] = typer.Argument(None, help="CSV manifest (or folder) with exposure brackets; or --config for a live bracket."),
     out_csv: Path = typer.Option(..., "--out", "-o", help="Response CSV to write (a PNG plot goes beside it)."),
     method: str = typer.Option("debevec", "--method", help="debevec | robertson | mitsunaga | slope (brackets 3 stops apart) | auto (slope unless it misfits the data)."),
     z_step: Optional[float] = typer.Option(None, "--z-step", help="Slice spacing in micrometres (folder/TIFF input; "
                                            "not needed: calibration does not use z)."),
     glob: Optional[str] = typer.Option(None, "--glob", help="Folder input: only images matching this pattern."),
     bracket: Optional[int] = typer.Option(None, "--bracket", help="Folder input: N consecutive images per z (EXIF exposures); default: the cycle the EXIF exposure times repeat, else 1."),
+    config: Optional[str] = typer.Option(None, "--config", help="Instead of a stack: a live bracket from this Micro-Manager configuration (as hdrsff acquire --config), at the stage's current z."),
+    exposures: Optional[str] = typer.Option(None, "--exposures", help="With --config: the bracket in milliseconds; default: chosen by a quick sweep (as acquire --auto-bracket)."),
 ):
-    """Recover the camera response curve from the exposure brackets of a stack (one bracket is enough)."""
+    """Recover the camera response curve from the exposure brackets of a stack (one bracket is enough),
+    or from a bracket snapped live through Micro-Manager (--config)."""
     import numpy as np
 
     from . import io as hio
     from .pipeline import _calibration_slices
     from .response import calibrate as calibrate_response
+
+    if (stack is None) == (config is None):
+        raise HdrsffError("give a stack (manifest or folder) or --config for a live bracket")
+    if config is not None:
+        brackets, times = _live_bracket(config, exposures)
+        try:
+            resp = calibrate_response(brackets, times, method=method)
+        except ValueError as e:
+            raise HdrsffError(f"{config}: calibration failed: {e}") from None
+        _write_response(resp, out_csv)
+        return
+    if exposures is not None:
+        raise HdrsffError("--exposures goes with --config (a stack's exposures are in its manifest)")
 
     kw = {"pattern": glob} if glob else {}
     if bracket != 1:
@@ -398,6 +431,10 @@ def calibrate(
         resp = calibrate_response(brackets, exposures, method=method)
     except ValueError as e:
         raise HdrsffError(f"{stack}: calibration failed: {e}") from None
+    _write_response(resp, out_csv)
+
+
+def _write_response(resp, out_csv: Path) -> None:
     try:
         out_csv.parent.mkdir(parents=True, exist_ok=True)
         resp.to_csv(out_csv)
@@ -405,6 +442,35 @@ def calibrate(
     except OSError as e:
         raise HdrsffError(f"{out_csv}: cannot write the response curve ({e.strerror or e})") from None
     out.print(f"wrote {out_csv} and {out_csv.with_suffix('.png')} ({resp.method}, {resp.channels} channel(s))")
+
+
+def _live_bracket(config: str, exposures: Optional[str]):
+    """``([bracket], [exposures_s])``: one bracket snapped through Micro-Manager at the stage's z."""
+    import numpy as np
+
+    from .acquire import auto_bracket, open_core
+
+    core = open_core(config)
+    if int(core.getImageBitDepth()) > 8:
+        raise HdrsffError(f"{config}: the camera gives {core.getImageBitDepth()}-bit images, merged as linear "
+                          f"data: no response curve is needed")
+    focus = core.getFocusDevice()
+    z = float(core.getPosition(focus)) if focus else 0.0
+    if exposures is None:
+        times, _ = auto_bracket(core, z)
+    else:
+        try:
+            times = [float(v) for v in exposures.split(",") if v.strip()]
+        except ValueError:
+            raise HdrsffError(f"--exposures {exposures!r}: expected comma-separated milliseconds") from None
+    if len(times) < 2:
+        raise HdrsffError(f"{config}: a response needs a bracket of at least 2 exposures, got {times}")
+    frames, seconds = [], []
+    for t in times:
+        core.setExposure(t)
+        seconds.append(float(core.getExposure()) / 1000.0)  # what the camera set, ms -> s
+        frames.append(np.asarray(core.snap()))
+    return [np.stack(frames)], [seconds]
 
 
 def _needs_step(path: Path) -> bool:

@@ -96,7 +96,7 @@ def _resumed(out: Path, z_um, exposures_ms) -> tuple[int, list]:
 
 def capture(core, z_um, exposures_ms, out_dir, *, config: str = "", settle_s: float = 0.0,
             overwrite: bool = False, resume: bool = False, progress: Callable[[int, int], None] | None = None,
-            started: Callable[[Path], None] | None = None) -> Path:
+            started: Callable[[Path], None] | None = None, extra: dict | None = None) -> Path:
     """Capture the bracket ``exposures_ms`` (milliseconds) at every z of ``z_um`` (micrometres) with
     ``core`` (:func:`hdrsff.acquire.open_core`) into ``out_dir``; returns the manifest's path.
 
@@ -104,7 +104,8 @@ def capture(core, z_um, exposures_ms, out_dir, *, config: str = "", settle_s: fl
     ``out_dir`` (refused otherwise: nothing a user has is overwritten).  ``resume``: continue the
     interrupted acquisition in ``out_dir`` (same plan) after its last complete bracket.
     ``progress(done, total)`` after each frame; ``started(manifest)`` once the manifest exists (a
-    reader can follow it from then on).  A stage that does not reach its target
+    reader can follow it from then on); ``extra``: more entries for ``acquisition.json`` (e.g. the
+    :func:`~hdrsff.acquire.bracket.auto_bracket` record).  A stage that does not reach its target
     (:data:`Z_TOLERANCE_UM`), a camera that fails to snap or a file that cannot be written stop the
     capture with one :class:`~hdrsff.errors.HdrsffError`, and an interrupt (Ctrl-C) stops it too; the
     brackets completed so far stay in the manifest, and ``acquisition.json`` says ``"complete": false``.
@@ -142,6 +143,7 @@ def capture(core, z_um, exposures_ms, out_dir, *, config: str = "", settle_s: fl
         "z_targets_um": z_um, "exposures_ms": exposures_ms, "settle_s": float(settle_s),
         "started": _dt.datetime.now().isoformat(timespec="milliseconds"), "frames": kept,
     }
+    info.update({k: v for k, v in (extra or {}).items() if v is not None})
     if resume:
         info["resumed_at_z_index"] = first
     total, done = len(z_um) * len(exposures_ms), first * len(exposures_ms)
