@@ -273,3 +273,31 @@ def test_calibrate_from_a_live_bracket(tmp_path):
     assert err <= 0.03, err
     d = _run(["calibrate", "--config", "demo", "--out", tmp_path / "r16.csv"])
     assert d.returncode == 2 and "16-bit" in d.stderr and len(d.stderr.strip().splitlines()) == 1
+
+
+_CAMERA_FAILS = textwrap.dedent('''
+    import sys
+    from hdrsff.acquire import capture, open_core
+    from hdrsff.errors import HdrsffError
+    core = open_core("simulated:dome@64x48")
+    mic, real, n = core.hdrsff_microscope, core.hdrsff_microscope.frame, [0]
+
+    def frame(z, t):  # the sixth frame never comes
+        n[0] += 1
+        if n[0] > 5:
+            raise TimeoutError("camera timed out after 5000 ms")
+        return real(z, t)
+    mic.frame = frame
+    try:
+        capture(core, [0.0, 10.0, 20.0, 30.0], [1, 4], sys.argv[1])
+    except HdrsffError as e:
+        print("ERROR", e)
+''')
+
+
+def test_a_camera_that_fails_stops_the_capture_in_one_line_and_keeps_the_brackets(tmp_path):
+    p = subprocess.run([sys.executable, "-c", _CAMERA_FAILS, str(tmp_path / "acq")], capture_output=True,
+                       text=True, timeout=120)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert "ERROR Camera: the camera did not deliver a frame at z = 20 um, 4 ms (camera timed out" in p.stdout
+    assert len(_manifest(tmp_path / "acq" / "manifest.csv")) == 4  # the two complete brackets

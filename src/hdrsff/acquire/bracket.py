@@ -57,7 +57,7 @@ def auto_bracket(core, z_um: float, *, stops: float = STOPS) -> tuple[list[float
         core.setExposure(lo * ratio ** k)
         try:
             img = _small(core.snap())
-        except RuntimeError as e:
+        except Exception as e:  # noqa: BLE001 - a C++ adapter raises RuntimeError, a Python device anything
             raise HdrsffError(f"{core.getCameraDevice()}: the camera did not deliver a probe frame at "
                               f"{lo * ratio ** k:g} ms ({' '.join(str(e).split())})") from None
         clipped = float(np.mean(img >= 0.98 * full))

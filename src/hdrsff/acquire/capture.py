@@ -177,7 +177,7 @@ def capture(core, z_um, exposures_ms, out_dir, *, config: str = "", settle_s: fl
                     e_set = float(core.getExposure())
                     try:
                         img = np.asarray(core.snap())
-                    except RuntimeError as e:
+                    except Exception as e:  # noqa: BLE001 - a C++ adapter raises RuntimeError, a Python device anything
                         raise HdrsffError(f"{cam}: the camera did not deliver a frame at z = {z_read:g} um, "
                                           f"{e_set:g} ms ({' '.join(str(e).split())})") from None
                     name = f"z{k:03d}_e{j}.tif"
