@@ -35,6 +35,10 @@ def test_demo_config_writes_33_frames_that_reconstruct_reads(tmp_path):
     assert len(rows) == 33 and len(list((out / "frames").glob("*.tif"))) == 33
     info = json.loads((out / "acquisition.json").read_text())
     assert info["complete"] and info["camera"] == "Camera" and info["focus"] == "Z" and info["bit_depth"] == 16
+    import useq
+
+    seq = useq.MDASequence.model_validate(info["useq_sequence"])  # the plan, as useq-schema reads it
+    assert list(seq.z_plan) == pytest.approx(list(np.arange(-10, 11, 2.0)))
     # the manifest's z is the stage's read-back, recorded per frame; the exposure the camera reports (s)
     assert [float(r["z_um"]) for r in rows] == pytest.approx([f["z_um"] for f in info["frames"]], abs=1e-5)
     assert sorted({float(r["z_um"]) for r in rows}) == pytest.approx(list(np.arange(-10, 11, 2.0)), abs=0.05)
@@ -184,21 +188,24 @@ def test_ctrl_c_stops_cleanly_and_resume_finishes(tmp_path):
     assert json.loads((tmp_path / "cut" / "acquisition.json").read_text())["complete"] is True
 
 
-def test_reconstruct_while_capturing(tmp_path):
+@pytest.mark.parametrize("spec, size", [("chip", "256x192"), ("letter", "512x384")])
+def test_reconstruct_while_capturing(tmp_path, spec, size):
     """--reconstruct: the reconstruction follows the manifest as the brackets complete and writes its
-    outputs when the stage stops; on the simulated chip its depth is within 5 % of simulate +
-    reconstruct of the same specimen, z positions and bracket."""
+    outputs when the stage stops; on the simulated chip and letter its depth is within 5 % of
+    simulate + reconstruct of the same specimen, z positions and bracket (the letter needs the
+    streaming tone mapping's first look over the first 5 slices: from the first slice alone, x1.10)."""
     code = textwrap.dedent('''
         import json, subprocess, sys, warnings
         import numpy as np, tifffile
         warnings.simplefilter("ignore")
         from hdrsff.pipeline import reconstruct
         from hdrsff.simulate import DEFAULT_EXPOSURES_S, simulate, write_acquisition
-        out = sys.argv[1]
-        acq = simulate("chip", height=192, width=256, n_slices=14)
+        out, spec, size = sys.argv[1], sys.argv[2], sys.argv[3]
+        w, h = (int(v) for v in size.split("x"))
+        acq = simulate(spec, height=h, width=w, n_slices=14)
         sim = reconstruct(write_acquisition(acq, out + "/sim") / "manifest.csv")
         z = acq.z_um
-        p = subprocess.run([sys.executable, "-m", "hdrsff", "acquire", "--config", "simulated:chip@256x192",
+        p = subprocess.run([sys.executable, "-m", "hdrsff", "acquire", "--config", f"simulated:{spec}@{size}",
                             "--z", f"{z[0]}:{z[-1]}:{(z[-1] - z[0]) / 13}", "--exposures",
                             ",".join(str(t * 1000) for t in DEFAULT_EXPOSURES_S), "--out", out + "/acq",
                             "--reconstruct"], capture_output=True, text=True)
@@ -208,7 +215,8 @@ def test_reconstruct_while_capturing(tmp_path):
         rmse = lambda d: float(np.sqrt(np.mean(((d - acq.specimen.height_um)[acq.mask] / step) ** 2)))
         print(json.dumps({"simulate": rmse(sim.depth), "acquire": rmse(depth), "stdout": p.stdout}))
     ''')
-    p = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True, text=True, timeout=300)
+    p = subprocess.run([sys.executable, "-c", code, str(tmp_path), spec, size], capture_output=True, text=True,
+                       timeout=300)
     assert p.returncode == 0, p.stderr[-3000:]
     got = json.loads(p.stdout.strip().splitlines()[-1])
     assert "after the last frame" in got["stdout"]

@@ -14,7 +14,8 @@ stage               stream                                   batch
 calibrate, merge    the response from the first bracket      from up to 6 brackets spread over z
 register            slice to slice, maps composed            every slice to the reference, and a
                                                              stack-wide magnification fit
-tone-map            FS-LTMO statistics from a first look,    the whole stack's statistics
+tone-map            FS-LTMO statistics from a first look at  the whole stack's statistics
+                    the first 5 slices (the look-ahead's),
                     refined; a short look-ahead along z
 focus               the same per-slice measure and edge-aware aggregation
 depth               the running state: the batch's peak fit  the whole focus curve: also the end and
@@ -410,8 +411,9 @@ class ChainRegister(Stage):
 
 class ToneMapSlice(Stage):
     """The streaming FS-LTMO (:class:`hdrsff.tonemap.local.StreamingLocal`): the stack statistics
-    from a first look at the first slice, refined as slices arrive, the base smoothed along z over a
-    short look-ahead; it gives each slice's display and log-encoded focus images (the fast preset:
+    from a first look at the first slices that the z look-ahead holds back anyway (5), refined as
+    slices arrive (not with ``stream_depth="batch"``), the base smoothed along z over the
+    look-ahead; it gives each slice's display and log-encoded focus images (the fast preset:
     the log of the luminance, :class:`hdrsff.tonemap.local.StreamingLog`).  Single frames pass
     untouched."""
 
@@ -420,31 +422,52 @@ class ToneMapSlice(Stage):
     def __init__(self):
         self.tm = None
         self.meta: dict = {}
+        self.early: list = []  # the first slices' radiance, held until the first look is complete
+
+    def _start(self, work):
+        from .tonemap.local import StreamingLocal, StreamingLog
+
+        if work.options.fast:  # the fast preset: the log of the luminance
+            self.tm = StreamingLog()
+            return
+        # the first look: the slices that the z-smoothing's look-ahead holds back anyway before the
+        # first slice comes out (its `delay`, 4 slices), so the statistics see 5 slices at no latency.
+        # stream_depth="batch": one mapping for the whole stack (the first look's statistics, not
+        # refined as slices arrive): the batch estimator's halo test compares the focus images'
+        # window means across z, which a mapping that changes from slice to slice shifts (screw,
+        # 70 frames: depth RMSE 1.953 refined -> 1.758 z-steps; the running state's 2.881 -> 2.874)
+        self.tm = StreamingLocal(self.early, focus=True, refine=work.options.stream_depth != "batch")
 
     def push(self, work, item):
-        from .tonemap.local import StreamingLocal, StreamingLog
+        from .tonemap.local import DEFAULTS, z_taps
 
         k, sl, rad, plain, m_k, info = item
         self.meta[k] = (sl, m_k, info)
         if plain is not None:
             return [(k, *self.meta.pop(k), *plain)]
         with work.timer("tonemap"):
-            if self.tm is None and work.options.fast:  # the fast preset: the log of the luminance
-                self.tm = StreamingLog()
-            elif self.tm is None:
-                # stream_depth="batch": one mapping for the whole stack (the first look's statistics, not
-                # refined as slices arrive): the batch estimator's halo test compares the focus images'
-                # window means across z, which a mapping that changes from slice to slice shifts (screw,
-                # 70 frames: depth RMSE 1.953 refined -> 1.758 z-steps; the running state's 2.881 -> 2.874)
-                self.tm = StreamingLocal([rad], focus=True, refine=work.options.stream_depth != "batch")
-            out = self.tm.push(rad)
+            if self.tm is None:
+                self.early.append(rad)
+                if not work.options.fast and len(self.early) <= z_taps(DEFAULTS["sigma_z"], DEFAULTS["truncate"]):
+                    return []
+                self._start(work)
+                out = [o for r in self.early for o in self.tm.push(r)]
+                self.early = []
+            else:
+                out = self.tm.push(rad)
         return [(j, *self.meta.pop(j), v, g) for j, v, g in out]
 
     def finish(self, work):
+        if self.tm is None and self.early:  # fewer slices than the first look wants
+            self._start(work)
+            out = [o for r in self.early for o in self.tm.push(r)]
+            self.early = []
+        else:
+            out = []
         if self.tm is None:
-            return []
+            return out
         with work.timer("tonemap"):
-            out = self.tm.finish()
+            out += self.tm.finish()
         return [(j, *self.meta.pop(j), v, g) for j, v, g in out]
 
 

@@ -9,8 +9,8 @@
   rows are appended, and flushed to disk, once its whole bracket is written, so an interrupted
   capture leaves a manifest of complete brackets;
 * ``acquisition.json``: the configuration, the devices, pixel size (the configuration's pixel-size
-  calibration), binning, bit depth, image size, the plan (z targets, exposures) and a timestamp of
-  every frame.
+  calibration), binning, bit depth, image size, the plan (z targets, exposures; also as a
+  useq-schema ``MDASequence``) and a timestamp of every frame.
 """
 from __future__ import annotations
 
@@ -143,6 +143,7 @@ def capture(core, z_um, exposures_ms, out_dir, *, config: str = "", settle_s: fl
         "z_targets_um": z_um, "exposures_ms": exposures_ms, "settle_s": float(settle_s),
         "started": _dt.datetime.now().isoformat(timespec="milliseconds"), "frames": kept,
     }
+    info["useq_sequence"] = _useq_plan(z_um, exposures_ms)
     info.update({k: v for k, v in (extra or {}).items() if v is not None})
     if resume:
         info["resumed_at_z_index"] = first
@@ -200,6 +201,18 @@ def capture(core, z_um, exposures_ms, out_dir, *, config: str = "", settle_s: fl
             info["complete"] = done == total
             _write_json(out / "acquisition.json", info)
     return manifest
+
+
+def _useq_plan(z_um, exposures_ms) -> dict | None:
+    """The plan as a useq-schema ``MDASequence`` (absolute z positions; the bracket, which useq has no
+    axis for, in its metadata), for tools that read Micro-Manager acquisition plans."""
+    try:
+        import useq
+    except ImportError:
+        return None
+    seq = useq.MDASequence(z_plan=useq.ZAbsolutePositions(absolute=list(z_um)),
+                           metadata={"hdrsff_bracket_ms": list(exposures_ms)})
+    return json.loads(seq.model_dump_json(exclude_defaults=True))
 
 
 def _write_json(path: Path, info: dict) -> None:
