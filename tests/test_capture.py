@@ -309,3 +309,40 @@ def test_a_camera_that_fails_stops_the_capture_in_one_line_and_keeps_the_bracket
     assert p.returncode == 0, p.stderr[-3000:]
     assert "ERROR Camera: the camera did not deliver a frame at z = 20 um, 4 ms (camera timed out" in p.stdout
     assert len(_manifest(tmp_path / "acq" / "manifest.csv")) == 4  # the two complete brackets
+
+
+def test_a_configuration_whose_device_does_not_load_is_one_line(tmp_path):
+    cfg = tmp_path / "broken.cfg"
+    cfg.write_text("Device,Camera,NoSuchAdapter,NoSuchCamera\nProperty,Core,Initialize,1\n")
+    p = _run(["acquire", "--config", cfg, "--z", "0:2:1", "--exposures", "5", "--out", tmp_path / "acq", "-q"])
+    assert p.returncode == 2 and "Traceback" not in p.stderr
+    assert f"{cfg}: the configuration did not load" in p.stderr and len(p.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "acq").exists()
+
+
+_DISK_FULL = textwrap.dedent('''
+    import errno, sys
+    import tifffile
+    from hdrsff.acquire import capture, open_core
+    from hdrsff.errors import HdrsffError
+    real, n = tifffile.imwrite, [0]
+
+    def imwrite(path, data, **kw):  # the disk fills up at the fifth frame
+        n[0] += 1
+        if n[0] == 5:
+            raise OSError(errno.ENOSPC, "No space left on device", str(path))
+        return real(path, data, **kw)
+    tifffile.imwrite = imwrite
+    try:
+        capture(open_core("simulated:dome@64x48"), [0.0, 10.0, 20.0], [1, 4], sys.argv[1])
+    except HdrsffError as e:
+        print("ERROR", e)
+''')
+
+
+def test_a_full_disk_stops_the_capture_in_one_line_and_keeps_the_brackets(tmp_path):
+    p = subprocess.run([sys.executable, "-c", _DISK_FULL, str(tmp_path / "acq")], capture_output=True, text=True,
+                       timeout=120)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert "z002_e0.tif: cannot write the frame (No space left on device)" in p.stdout
+    assert len(_manifest(tmp_path / "acq" / "manifest.csv")) == 4
