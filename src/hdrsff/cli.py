@@ -382,6 +382,100 @@ class _FollowReconstruction:
 
 
 @app.command()
+def measure(
+    depth: Path = typer.Argument(..., help="Height map: a float TIFF in micrometres (depth.tiff)."),
+    pixel_size: Optional[float] = typer.Option(None, "--pixel-size", help="Pixel size in micrometres; default: the TIFF's resolution tags (depth.tiff carries them), else summary.json beside it."),
+    mask: Optional[Path] = typer.Option(None, "--mask", help="Pixels that count (mask.png: non-zero = specimen)."),
+    reliability: Optional[Path] = typer.Option(None, "--reliability", help="reliability.tiff: with --min-db, leave out the pixels below it."),
+    min_db: Optional[float] = typer.Option(None, "--min-db", help="With --reliability: the least reliability (dB) of a pixel that counts."),
+    form: str = typer.Option("plane", "--form", help="Form removal: none | plane | poly2 | poly3 | sphere."),
+    s_filter: Optional[float] = typer.Option(None, "--s-filter", help="S-filter nesting index, micrometres (ISO 16610-61 Gaussian: removes the smaller scales)."),
+    l_filter: Optional[float] = typer.Option(None, "--l-filter", help="L-filter nesting index, micrometres (removes the longer wavelengths)."),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the parameters as JSON."),
+):
+    """ISO 25178-2 areal parameters of a height map (Sa, Sq, Sp, Sv, Sz, Ssk, Sku, Sdq, Sdr) after form
+    removal and the Gaussian S- and L-filters."""
+    import json
+
+    import numpy as np
+
+    from . import metrics, metrology
+
+    z = metrics.read_height_map(depth, "height map")
+    if z.ndim != 2:
+        raise HdrsffError(f"{depth}: a height map is one 2-D image")
+    px, px_from = pixel_size, "--pixel-size"
+    if px is None:
+        px, px_from = _pixel_size_of(depth)
+    if not (px and 0 < px < float("inf")):
+        raise HdrsffError(f"--pixel-size must be a positive number of micrometres, got {px}")
+    if form not in metrology.FORMS:
+        raise HdrsffError(f"--form must be one of {', '.join(metrology.FORMS)}, not {form!r}")
+    for name, v in (("--s-filter", s_filter), ("--l-filter", l_filter)):
+        if v is not None and not 0 < v < float("inf"):
+            raise HdrsffError(f"{name} must be a positive number of micrometres, got {v}")
+    if (reliability is None) != (min_db is None):
+        raise HdrsffError("--reliability and --min-db go together")
+    m = np.ones(z.shape, bool)
+    if mask is not None:
+        mk = metrics.read_mask(mask)
+        if mk.shape != z.shape:
+            raise HdrsffError(f"{mask}: the mask is {mk.shape[1]} x {mk.shape[0]}, the height map {z.shape[1]} x {z.shape[0]}")
+        m &= mk
+    if reliability is not None:
+        r = metrics.read_height_map(reliability, "reliability map")
+        if r.shape != z.shape:
+            raise HdrsffError(f"{reliability}: the reliability map's size differs from the height map's")
+        m &= r >= float(min_db)
+    try:
+        res = metrology.measure(z, px, m, form=form, s_cutoff_um=s_filter, l_cutoff_um=l_filter)
+    except ValueError as e:
+        raise HdrsffError(f"{depth}: {e}") from None
+    res["pixel_size_from"] = px_from
+    from rich.table import Table
+
+    units = {"Sa": "µm", "Sq": "µm", "Sp": "µm", "Sv": "µm", "Sz": "µm", "Ssk": "", "Sku": "", "Sdq": "", "Sdr": "%"}
+    t = Table(title=str(depth), caption=f"form {form}, S-filter {s_filter or '-'} µm, L-filter {l_filter or '-'} µm, "
+                                       f"pixel {px:g} µm ({px_from}), {100 * res['fraction_used']:.1f} % of the pixels")
+    t.add_column("parameter")
+    t.add_column("value", justify="right")
+    t.add_column("unit")
+    for k, u in units.items():
+        t.add_row(k, f"{res[k]:.5g}", u)
+    out.print(t)
+    if json_out is not None:
+        try:
+            json_out.write_text(json.dumps(res, indent=1))
+        except OSError as e:
+            raise HdrsffError(f"{json_out}: cannot write ({e.strerror or e})") from None
+
+
+def _pixel_size_of(path: Path) -> tuple[float | None, str | None]:
+    """The pixel size (um) a height TIFF carries (X/YResolution in pixels per cm or inch), else the
+    summary.json beside it; ``(None, None)`` where neither says."""
+    import json
+
+    try:
+        import tifffile
+
+        with tifffile.TiffFile(path) as tif:
+            tags = tif.pages[0].tags
+            xr, unit = tags.get("XResolution"), tags.get("ResolutionUnit")
+            if xr is not None and unit is not None and int(unit.value) in (2, 3):
+                num, den = xr.value
+                if num:
+                    return (1e4 if int(unit.value) == 3 else 25400.0) * den / num, "TIFF resolution"
+    except Exception:  # noqa: BLE001 - not a TIFF, or no tags: look further
+        pass
+    summ = path.parent / "summary.json"
+    try:
+        v = json.loads(summ.read_text())["parameters"]["pixel_size_um"]
+        return float(v), "summary.json"
+    except (OSError, ValueError, KeyError, TypeError):
+        return None, None
+
+
+@app.command()
 def calibrate(
     stack: Optional[Path] = typer.Argument(None, help="CSV manifest (or folder) with exposure brackets; or --config for a live bracket."),
     out_csv: Path = typer.Option(..., "--out", "-o", help="Response CSV to write (a PNG plot goes beside it)."),

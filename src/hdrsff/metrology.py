@@ -1,0 +1,190 @@
+"""Surface metrology on a height map: form removal, the areal Gaussian filter, ISO 25178-2 parameters.
+
+Pure functions on a height map ``z`` (micrometres, (H, W)), its pixel size (micrometres) and an
+optional mask of the pixels that count (the specimen, the reliable pixels):
+
+* :func:`remove_form` -- the F-operator: subtract the least-squares plane, a polynomial of total
+  degree ``n`` in x and y, or a sphere, fitted to the masked pixels;
+* :func:`gaussian_filter` -- the areal Gaussian filter of ISO 16610-61, weighting function
+  ``s(x, y) = 1 / (alpha^2 lc^2) exp(-pi (x^2 + y^2) / (alpha lc)^2)``, ``alpha = sqrt(ln 2 / pi)``,
+  so that a sinusoid of wavelength ``lc`` (the nesting index) keeps 50 % of its amplitude; as a
+  Gaussian ``sigma = lc sqrt(ln 2) / (pi sqrt 2)``.  Edges and masked pixels are handled by
+  normalised convolution (the weights renormalised over the valid pixels, an end-effect correction
+  of ISO 16610-28) or by reflection; :func:`s_filter` keeps the low-pass (removes the small scales),
+  :func:`l_filter` the high-pass (removes the long wavelengths);
+* :func:`height_parameters` -- ISO 25178-2 Sa, Sq, Sp, Sv, Sz, Ssk, Sku of the scale-limited surface
+  (its mean over the evaluation area removed);
+* :func:`hybrid_parameters` -- Sdq (root mean square gradient: forward differences, each direction
+  averaged over its own differences) and Sdr (developed interfacial area ratio, %: every cell split
+  into two triangles along each diagonal and the two areas averaged, ISO 25178-2:2021 Annex D,
+  eq. D.15);
+* :func:`measure` -- all of them after the form removal and the filters, with the fraction of the
+  pixels used.
+"""
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+__all__ = ["FORMS", "remove_form", "gaussian_sigma_px", "gaussian_filter", "s_filter", "l_filter",
+           "height_parameters", "hybrid_parameters", "measure"]
+
+FORMS = ("none", "plane", "poly2", "poly3", "sphere")
+_ALPHA = math.sqrt(math.log(2.0) / math.pi)
+
+
+def _valid(z: np.ndarray, mask) -> np.ndarray:
+    m = np.isfinite(z)
+    if mask is not None:
+        mask = np.asarray(mask, bool)
+        if mask.shape != z.shape:
+            raise ValueError(f"mask {mask.shape} must have the height map's shape {z.shape}")
+        m &= mask
+    return m
+
+
+def _coords(shape, pixel_um: float):
+    h, w = shape
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    # centred and scaled to ~[-1, 1]: a well-conditioned polynomial basis
+    cx, cy, s = (w - 1) / 2.0, (h - 1) / 2.0, max(h, w) / 2.0
+    return (xx - cx) / s, (yy - cy) / s, s * pixel_um
+
+
+def remove_form(z, pixel_um: float = 1.0, form: str = "plane", mask=None) -> tuple[np.ndarray, np.ndarray]:
+    """``(residual, form_surface)``: ``z`` less its form fitted by least squares to the valid pixels.
+
+    ``form``: ``"none"``, ``"plane"``, ``"poly2"`` / ``"poly3"`` (all monomials ``x^i y^j``,
+    ``i + j <= n``) or ``"sphere"`` (the algebraic sphere ``x^2 + y^2 + z^2 + a x + b y + c z + d = 0``
+    in micrometres, evaluated on the side of its centre that the data lie on).  Invalid pixels (NaN,
+    outside ``mask``) get the form too and stay NaN in the residual.
+    """
+    z = np.asarray(z, np.float64)
+    if z.ndim != 2:
+        raise ValueError(f"the height map must be 2-D, got shape {z.shape}")
+    if form not in FORMS:
+        raise ValueError(f"form must be one of {', '.join(FORMS)}, not {form!r}")
+    m = _valid(z, mask)
+    if form == "none" or not m.any():
+        return z.copy(), np.zeros_like(z)
+    x, y, scale = _coords(z.shape, float(pixel_um))
+    if form == "sphere":
+        X, Y = x * scale, y * scale  # micrometres
+        A = np.stack([X[m], Y[m], z[m], np.ones(m.sum())], axis=1)
+        rhs = -(X[m] ** 2 + Y[m] ** 2 + z[m] ** 2)
+        (a, b, c, d), *_ = np.linalg.lstsq(A, rhs, rcond=None)
+        x0, y0, z0 = -a / 2, -b / 2, -c / 2
+        r2 = x0 * x0 + y0 * y0 + z0 * z0 - d
+        side = 1.0 if np.median(z[m]) >= z0 else -1.0
+        under = np.maximum(r2 - (X - x0) ** 2 - (Y - y0) ** 2, 0.0)
+        fit = z0 + side * np.sqrt(under)
+    else:
+        deg = {"plane": 1, "poly2": 2, "poly3": 3}[form]
+        terms = [(i, j) for n in range(deg + 1) for i in range(n + 1) for j in [n - i]]
+        A = np.stack([x[m] ** i * y[m] ** j for i, j in terms], axis=1)
+        coef, *_ = np.linalg.lstsq(A, z[m], rcond=None)
+        fit = sum(c * x ** i * y ** j for c, (i, j) in zip(coef, terms))
+    res = z - fit
+    res[~m] = np.nan
+    return res, fit
+
+
+def gaussian_sigma_px(cutoff_um: float, pixel_um: float) -> float:
+    """The Gaussian sigma (pixels) of the ISO 16610-61 filter of nesting index ``cutoff_um``."""
+    return float(cutoff_um) / float(pixel_um) * _ALPHA / math.sqrt(2.0 * math.pi)
+
+
+def gaussian_filter(z, cutoff_um: float, pixel_um: float = 1.0, mask=None, *, edge: str = "normalised") -> np.ndarray:
+    """The mean line (surface) of the areal Gaussian filter (module docstring); NaN stays NaN.
+
+    ``edge="normalised"``: normalised convolution over the valid pixels (no data is invented
+    beyond the edge or in holes); ``"reflect"``: the surface mirrored at the frame's edges (holes
+    must then be absent)."""
+    z = np.asarray(z, np.float64)
+    if not cutoff_um > 0:
+        raise ValueError(f"the nesting index must be positive micrometres, got {cutoff_um}")
+    sigma = gaussian_sigma_px(cutoff_um, pixel_um)
+    m = _valid(z, mask)
+    k = int(math.ceil(4.0 * sigma)) * 2 + 1
+    if edge == "reflect":
+        if not m.all():
+            raise ValueError("edge='reflect' needs a height map without missing or masked pixels")
+        return cv2.GaussianBlur(z, (k, k), sigma, borderType=cv2.BORDER_REFLECT)
+    if edge != "normalised":
+        raise ValueError(f"edge must be 'normalised' or 'reflect', not {edge!r}")
+    num = cv2.GaussianBlur(np.where(m, z, 0.0), (k, k), sigma, borderType=cv2.BORDER_CONSTANT)
+    den = cv2.GaussianBlur(m.astype(np.float64), (k, k), sigma, borderType=cv2.BORDER_CONSTANT)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out = num / den
+    out[~m] = np.nan
+    return out
+
+
+def s_filter(z, cutoff_um: float, pixel_um: float = 1.0, mask=None, **kw) -> np.ndarray:
+    """The S-filter: the surface without its scales below ``cutoff_um`` (the Gaussian's mean surface)."""
+    return gaussian_filter(z, cutoff_um, pixel_um, mask, **kw)
+
+
+def l_filter(z, cutoff_um: float, pixel_um: float = 1.0, mask=None, **kw) -> np.ndarray:
+    """The L-filter: the surface less its wavelengths above ``cutoff_um`` (``z`` minus the mean surface)."""
+    return np.asarray(z, np.float64) - gaussian_filter(z, cutoff_um, pixel_um, mask, **kw)
+
+
+def height_parameters(z, mask=None) -> dict:
+    """ISO 25178-2 height parameters of the valid pixels, about their mean: Sa, Sq, Sp, Sv, Sz (um)
+    and Ssk, Sku (dimensionless)."""
+    z = np.asarray(z, np.float64)
+    v = z[_valid(z, mask)]
+    if v.size == 0:
+        raise ValueError("no valid pixel to measure")
+    c = v - v.mean()
+    sq = math.sqrt(float(np.mean(c * c)))
+    sp, sv = float(c.max()), float(-c.min())
+    return {"Sa": float(np.mean(np.abs(c))), "Sq": sq, "Sp": sp, "Sv": sv, "Sz": sp + sv,
+            "Ssk": float(np.mean(c ** 3)) / sq ** 3 if sq > 0 else 0.0,
+            "Sku": float(np.mean(c ** 4)) / sq ** 4 if sq > 0 else 0.0}
+
+
+def hybrid_parameters(z, pixel_um: float = 1.0, mask=None) -> dict:
+    """Sdq (dimensionless) and Sdr (%) of the valid pixels (module docstring): a difference counts
+    where both of its pixels are valid, a cell where its four corners are."""
+    z = np.asarray(z, np.float64)
+    m = _valid(z, mask)
+    d = float(pixel_um)
+    gx, gy = np.diff(z, axis=1) / d, np.diff(z, axis=0) / d
+    mx, my = m[:, 1:] & m[:, :-1], m[1:, :] & m[:-1, :]
+    if not (mx.any() and my.any()):
+        raise ValueError("too few valid neighbours for the gradient parameters")
+    sdq = math.sqrt(float(np.mean(gx[mx] ** 2)) + float(np.mean(gy[my] ** 2)))
+    # a cell's area: its four corner triangles (one x edge and one y edge each) halved
+    dzx, dzy = np.diff(z, axis=1), np.diff(z, axis=0)
+    ex0, ex1 = dzx[:-1, :], dzx[1:, :]  # the cell's lower and upper x edges
+    ey0, ey1 = dzy[:, :-1], dzy[:, 1:]  # its left and right y edges
+    dd = d * d
+    area = 0.25 * sum(np.sqrt((d * ex) ** 2 + (d * ey) ** 2 + dd * dd)
+                      for ex, ey in ((ex0, ey0), (ex0, ey1), (ex1, ey0), (ex1, ey1)))
+    cells = m[:-1, :-1] & m[:-1, 1:] & m[1:, :-1] & m[1:, 1:]
+    if not cells.any():
+        raise ValueError("no cell with four valid corners for Sdr")
+    sdr = (float(area[cells].sum()) / (cells.sum() * dd) - 1.0) * 100.0
+    return {"Sdq": sdq, "Sdr": sdr}
+
+
+def measure(z, pixel_um: float = 1.0, mask=None, *, form: str = "plane", s_cutoff_um: float | None = None,
+            l_cutoff_um: float | None = None, edge: str = "normalised") -> dict:
+    """The parameters of the scale-limited surface: ``z`` with its ``form`` removed, then the S-filter
+    (``s_cutoff_um``) and the L-filter (``l_cutoff_um``) where given; the heights and hybrid
+    parameters, the fraction of the pixels used, and the settings."""
+    z = np.asarray(z, np.float64)
+    m = _valid(z, mask)
+    res, _ = remove_form(z, pixel_um, form, m)
+    if s_cutoff_um:
+        res = s_filter(res, s_cutoff_um, pixel_um, m, edge=edge)
+    if l_cutoff_um:
+        res = l_filter(res, l_cutoff_um, pixel_um, m, edge=edge)
+    out = {**height_parameters(res, m), **hybrid_parameters(res, pixel_um, m)}
+    out.update(fraction_used=float(m.mean()), form=form, s_filter_um=s_cutoff_um, l_filter_um=l_cutoff_um,
+               pixel_size_um=float(pixel_um))
+    return out

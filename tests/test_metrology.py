@@ -1,0 +1,145 @@
+"""hdrsff.metrology: closed forms on analytic surfaces, the Gaussian filter's transmission, and agreement
+with an independent implementation (surfalize, GPL-3: a test-only reference, never imported by the
+library); hdrsff measure on a reconstruction."""
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from hdrsff import metrology as M
+
+N, PX = 512, 0.5  # 512 x 512 px of 0.5 um
+
+
+def _grid():
+    yy, xx = np.mgrid[0:N, 0:N].astype(np.float64)
+    return xx * PX, yy * PX
+
+
+def test_sinusoid_closed_forms_within_half_a_percent():
+    """z = A sin(2 pi x / lambda), 8 whole periods: Sa = 2A/pi, Sq = A/sqrt 2, Sz = 2A, Ssk = 0, Sku = 1.5,
+    Sdq = 2 pi A / (lambda sqrt 2)."""
+    x, _ = _grid()
+    a, lam = 2.0, N * PX / 8
+    z = a * np.sin(2 * np.pi * x / lam)
+    p = M.measure(z, PX, form="none")
+    assert p["Sa"] == pytest.approx(2 * a / np.pi, rel=0.005)
+    assert p["Sq"] == pytest.approx(a / math.sqrt(2), rel=0.005)
+    assert p["Sz"] == pytest.approx(2 * a, rel=0.005)
+    assert abs(p["Ssk"]) < 1e-3 and p["Sku"] == pytest.approx(1.5, rel=0.005)
+    assert p["Sdq"] == pytest.approx(2 * np.pi * a / lam / math.sqrt(2), rel=0.005)
+
+
+def test_plane_and_sphere_vanish_after_their_form_removal():
+    x, y = _grid()
+    plane = 3.0 + 0.02 * x - 0.05 * y
+    p = M.measure(plane, PX, form="plane")
+    assert p["Sq"] < 1e-9 and p["Sdr"] < 1e-9
+    r, cx, cy = 400.0, 120.0, 140.0  # a spherical cap of radius 400 um
+    cap = np.sqrt(r * r - (x - cx) ** 2 - (y - cy) ** 2) - 300.0
+    sq_plane = M.measure(cap, PX, form="plane")["Sq"]
+    assert sq_plane > 5.0
+    assert M.measure(cap, PX, form="sphere")["Sq"] < 1e-6
+    assert M.measure(cap + plane, PX, form="poly2")["Sq"] < 0.05 * sq_plane  # a quadratic takes > 95 % of it
+
+
+def test_gaussian_noise_skewness_and_kurtosis():
+    z = np.random.default_rng(0).normal(0.0, 0.3, (N, N))
+    p = M.height_parameters(z)
+    assert p["Sq"] == pytest.approx(0.3, rel=0.01)
+    assert abs(p["Ssk"]) < 0.02 and p["Sku"] == pytest.approx(3.0, abs=0.05)
+
+
+def test_a_step_gives_its_height_in_sz_and_sq():
+    x, _ = _grid()
+    z = np.where(x < N * PX / 2, 0.0, 5.0)  # a 5 um step, half the field each side
+    p = M.measure(z, PX, form="none")
+    assert p["Sz"] == pytest.approx(5.0, rel=1e-9) and p["Sq"] == pytest.approx(2.5, rel=1e-9)
+
+
+@pytest.mark.parametrize("edge", ["normalised", "reflect"])
+def test_gaussian_filter_transmits_half_the_amplitude_at_its_nesting_index(edge):
+    """ISO 16610-61: a sinusoid of wavelength equal to the nesting index keeps 50 % (+-1 %) of its
+    amplitude in the mean surface; at 10 x the index, ~100 %; at 1/3, ~0."""
+    x, _ = _grid()
+    lc = 16.0
+    for lam, want, tol in ((lc, 0.5, 0.01), (10 * lc, 1.0, 0.02), (lc / 3, 0.0, 0.01)):
+        z = np.sin(2 * np.pi * x / lam)
+        f = M.gaussian_filter(z, lc, PX, edge=edge)
+        inner = f[N // 2, 100:N - 100]  # away from the edges
+        assert (inner.max() - inner.min()) / 2 == pytest.approx(want, abs=tol), lam
+    assert M.gaussian_sigma_px(lc, PX) == pytest.approx(lc / PX * math.sqrt(math.log(2)) / (math.pi * math.sqrt(2)))
+
+
+def test_masked_pixels_are_left_out():
+    rng = np.random.default_rng(2)
+    z = rng.normal(size=(64, 64))
+    m = np.ones(z.shape, bool)
+    m[:, :20] = False
+    z2 = z.copy()
+    z2[:, :20] = 1e6  # whatever lies outside the mask does not count
+    assert M.measure(z2, 1.0, m, form="plane") == pytest.approx(M.measure(z, 1.0, m, form="plane"))
+    assert M.measure(z, 1.0, m)["fraction_used"] == pytest.approx(44 / 64)
+
+
+def _surfaces():
+    from scipy.ndimage import gaussian_filter
+
+    x, y = _grid()
+    rough = gaussian_filter(np.random.default_rng(1).normal(size=(N, N)), 3) * 2 + 0.01 * x + 0.02 * y
+    sine = 1.5 * np.sin(2 * np.pi * x / 37.0) * np.cos(2 * np.pi * y / 53.0) + 0.003 * x
+    from hdrsff.pipeline import reconstruct
+    from hdrsff.simulate import simulate, write_acquisition
+    import tempfile, warnings
+    with tempfile.TemporaryDirectory() as d, warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        acq = simulate("chip", height=192, width=256, n_slices=14)
+        chip = reconstruct(write_acquisition(acq, d) / "manifest.csv").depth.astype(np.float64)
+    return {"rough": (rough, PX), "sinusoid": (sine, PX), "reconstructed chip": (chip, float(acq.specimen.pixel_um))}
+
+
+@pytest.fixture(scope="module")
+def surfaces():
+    return _surfaces()
+
+
+PARAMS = ("Sa", "Sq", "Sp", "Sv", "Sz", "Ssk", "Sku", "Sdq", "Sdr")
+
+
+@pytest.mark.parametrize("name", ["rough", "sinusoid", "reconstructed chip"])
+@pytest.mark.parametrize("l_cut", [None, 25.0])
+def test_agrees_with_surfalize_within_1_percent(surfaces, name, l_cut):
+    """The same form removal (least-squares plane) and, where given, the same L-filter (Gaussian,
+    reflected at the edges): every parameter within 1 %."""
+    surfalize = pytest.importorskip("surfalize")
+    z, px = surfaces[name]
+    mine = M.measure(z, px, form="plane", l_cutoff_um=l_cut, edge="reflect")
+    s = surfalize.Surface(z.copy(), px, px)
+    s.level(inplace=True)
+    if l_cut is not None:
+        s.filter("highpass", l_cut, inplace=True)
+    for k in PARAMS:
+        ref = float(getattr(s, k)())
+        assert mine[k] == pytest.approx(ref, rel=0.01, abs=1e-9), (name, k, mine[k], ref)
+
+
+def test_hdrsff_measure_prints_the_table_and_writes_json(tmp_path):
+    from hdrsff.surface import write_height_tiff
+
+    x, _ = _grid()
+    z = (2.0 * np.sin(2 * np.pi * x / (N * PX / 8))).astype(np.float32)
+    write_height_tiff(tmp_path / "depth.tiff", z, PX)
+    p = subprocess.run([sys.executable, "-m", "hdrsff", "measure", str(tmp_path / "depth.tiff"), "--form", "none",
+                        "--json", str(tmp_path / "m.json")], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    got = json.loads((tmp_path / "m.json").read_text())
+    assert got["pixel_size_um"] == pytest.approx(PX) and got["pixel_size_from"] == "TIFF resolution"
+    assert got["Sa"] == pytest.approx(4.0 / np.pi, rel=0.005) and "Sdr" in p.stdout
+    bad = subprocess.run([sys.executable, "-m", "hdrsff", "measure", str(tmp_path / "depth.tiff"), "--form", "cube"],
+                         capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "--form must be one of" in bad.stderr and "Traceback" not in bad.stderr
