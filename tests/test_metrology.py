@@ -143,3 +143,51 @@ def test_hdrsff_measure_prints_the_table_and_writes_json(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "hdrsff", "measure", str(tmp_path / "depth.tiff"), "--form", "cube"],
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "--form must be one of" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_step_height_along_a_line_on_a_tilted_noisy_step():
+    """A 7.5 um step on a plane tilted 0.01 along the line, noise 0.05 um: the height within 1 % and
+    its stated uncertainty consistent with the scatter (the error within 4 uncertainties)."""
+    x, y = _grid()
+    rng = np.random.default_rng(5)
+    z = 0.01 * x + 0.003 * y + np.where(x > 128.0, 7.5, 0.0) + rng.normal(0, 0.05, x.shape)
+    r = M.step_height(z, (100, 256, 412, 256), PX)  # pixels: the edge at x = 256 px
+    assert r["height_um"] == pytest.approx(7.5, rel=0.01)
+    assert r["uncertainty_um"] < 0.05 and abs(r["height_um"] - 7.5) < 4 * r["uncertainty_um"] + 1e-3
+    assert r["slope"] == pytest.approx(0.01, abs=1e-3)
+    assert M.step_height(z, (412, 256, 100, 256), PX)["height_um"] == pytest.approx(-r["height_um"], rel=1e-9)
+    with pytest.raises(ValueError, match="leaves"):
+        M.step_height(z, (100, 256, 700, 256), PX)
+
+
+def test_areal_step_height_between_two_regions():
+    x, y = _grid()
+    z = 0.02 * x - 0.01 * y + np.where(y > 128.0, -3.0, 0.0)
+    lower, upper = y > 140.0, y < 116.0
+    r = M.step_height_areal(z, lower, upper, PX)
+    assert r["height_um"] == pytest.approx(3.0, rel=1e-9) and r["uncertainty_um"] < 1e-9
+
+
+def test_step_height_on_the_simulated_chip_within_1_percent_of_the_truth(tmp_path):
+    """The die (180 um) above the leads (60 um) of the simulated chip, 512 x 384: areal step between the
+    two regions (eroded by 5 px, the edges left out) on the reconstruction, against the same on the
+    true height map: within 1 % (measured +0.62 %)."""
+    import cv2
+    import warnings
+
+    from hdrsff.pipeline import reconstruct
+    from hdrsff.simulate import simulate, write_acquisition
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        acq = simulate("chip", n_slices=14)
+        rec = reconstruct(write_acquisition(acq, tmp_path / "acq") / "manifest.csv")
+    h, px = acq.specimen.height_um, float(acq.specimen.pixel_um)
+    k = np.ones((11, 11), np.uint8)
+    die = cv2.erode((h > 170).astype(np.uint8), k).astype(bool)
+    lead = cv2.erode(((h > 50) & (h < 70)).astype(np.uint8), k).astype(bool)
+    true = M.step_height_areal(h, lead, die, px)["height_um"]
+    got = M.step_height_areal(rec.depth, lead, die, px)
+    assert true == pytest.approx(120.0, rel=0.01)
+    assert got["height_um"] == pytest.approx(true, rel=0.01), (got, true)
+    assert 0 < got["uncertainty_um"] < 0.1

@@ -391,10 +391,12 @@ def measure(
     form: str = typer.Option("plane", "--form", help="Form removal: none | plane | poly2 | poly3 | sphere."),
     s_filter: Optional[float] = typer.Option(None, "--s-filter", help="S-filter nesting index, micrometres (ISO 16610-61 Gaussian: removes the smaller scales)."),
     l_filter: Optional[float] = typer.Option(None, "--l-filter", help="L-filter nesting index, micrometres (removes the longer wavelengths)."),
+    step: Optional[str] = typer.Option(None, "--step", help="Step height along a line x0,y0,x1,y1 (pixels) that crosses one edge: both levels fitted by one line with a step (the transition left out)."),
+    step_masks: Optional[str] = typer.Option(None, "--step-masks", help="Step height between two regions LOWER.png,UPPER.png (non-zero = in), with one shared plane."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the parameters as JSON."),
 ):
     """ISO 25178-2 areal parameters of a height map (Sa, Sq, Sp, Sv, Sz, Ssk, Sku, Sdq, Sdr) after form
-    removal and the Gaussian S- and L-filters."""
+    removal and the Gaussian S- and L-filters; step heights along a line or between two regions."""
     import json
 
     import numpy as np
@@ -432,6 +434,31 @@ def measure(
     except ValueError as e:
         raise HdrsffError(f"{depth}: {e}") from None
     res["pixel_size_from"] = px_from
+    steps = {}
+    if step is not None:
+        try:
+            line = [float(v) for v in step.split(",")]
+            if len(line) != 4:
+                raise ValueError
+        except ValueError:
+            raise HdrsffError(f"--step {step!r}: expected x0,y0,x1,y1 in pixels") from None
+        try:
+            steps["line"] = metrology.step_height(np.where(m, z, np.nan), line, px)
+        except ValueError as e:
+            raise HdrsffError(f"--step {step}: {e}") from None
+    if step_masks is not None:
+        parts = step_masks.split(",")
+        if len(parts) != 2:
+            raise HdrsffError(f"--step-masks {step_masks!r}: expected LOWER.png,UPPER.png")
+        lo, up = (metrics.read_mask(Path(q)) for q in parts)
+        if lo.shape != z.shape or up.shape != z.shape:
+            raise HdrsffError(f"--step-masks: the masks must be {z.shape[1]} x {z.shape[0]}, like the height map")
+        try:
+            steps["regions"] = metrology.step_height_areal(z, lo & m, up & m, px)
+        except ValueError as e:
+            raise HdrsffError(f"--step-masks {step_masks}: {e}") from None
+    if steps:
+        res["step_height"] = steps
     from rich.table import Table
 
     units = {"Sa": "µm", "Sq": "µm", "Sp": "µm", "Sv": "µm", "Sz": "µm", "Ssk": "", "Sku": "", "Sdq": "", "Sdr": "%"}
@@ -442,6 +469,8 @@ def measure(
     t.add_column("unit")
     for k, u in units.items():
         t.add_row(k, f"{res[k]:.5g}", u)
+    for name, st in steps.items():
+        t.add_row(f"step ({name})", f"{st['height_um']:.5g} ± {st['uncertainty_um']:.2g}", "µm")
     out.print(t)
     if json_out is not None:
         try:

@@ -19,7 +19,13 @@ optional mask of the pixels that count (the specimen, the reliable pixels):
   into two triangles along each diagonal and the two areas averaged, ISO 25178-2:2021 Annex D,
   eq. D.15);
 * :func:`measure` -- all of them after the form removal and the filters, with the fraction of the
-  pixels used.
+  pixels used;
+* :func:`profile` -- the heights along a line, and :func:`step_height` -- the height of the step
+  that a line crosses, ISO 5436-1 type A style: the two levels on either side of the edge (the
+  transition zone left out) fitted by one least-squares line with a step, ``z = a + b t + h [t >
+  t_edge]`` (a shared slope: tilt does not bias ``h``), with the standard uncertainty of ``h`` from
+  the fit's residual scatter; :func:`step_height_areal` does the same between two masked regions
+  with a shared plane.
 """
 from __future__ import annotations
 
@@ -29,7 +35,8 @@ import cv2
 import numpy as np
 
 __all__ = ["FORMS", "remove_form", "gaussian_sigma_px", "gaussian_filter", "s_filter", "l_filter",
-           "height_parameters", "hybrid_parameters", "measure"]
+           "height_parameters", "hybrid_parameters", "measure", "profile", "step_height", "step_height_areal",
+           "STEP_MARGIN"]
 
 FORMS = ("none", "plane", "poly2", "poly3", "sphere")
 _ALPHA = math.sqrt(math.log(2.0) / math.pi)
@@ -188,3 +195,75 @@ def measure(z, pixel_um: float = 1.0, mask=None, *, form: str = "plane", s_cutof
     out.update(fraction_used=float(m.mean()), form=form, s_filter_um=s_cutoff_um, l_filter_um=l_cutoff_um,
                pixel_size_um=float(pixel_um))
     return out
+
+
+def profile(z, line, pixel_um: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """``(t_um, heights)`` along ``line = (x0, y0, x1, y1)`` (pixels, column/row): samples one pixel
+    apart, bilinear; NaN where a sample's neighbours are not all finite or it lies outside the map."""
+    z = np.asarray(z, np.float64)
+    x0, y0, x1, y1 = (float(v) for v in line)
+    length = math.hypot(x1 - x0, y1 - y0)
+    if length < 2:
+        raise ValueError(f"the line {line} is shorter than 2 pixels")
+    n = int(math.floor(length)) + 1
+    t = np.linspace(0.0, 1.0, n)
+    xs, ys = x0 + t * (x1 - x0), y0 + t * (y1 - y0)
+    h, w = z.shape
+    if xs.min() < 0 or ys.min() < 0 or xs.max() > w - 1 or ys.max() > h - 1:
+        raise ValueError(f"the line {line} leaves the {w} x {h} map")
+    out = cv2.remap(z.astype(np.float32), xs.astype(np.float32)[None], ys.astype(np.float32)[None],
+                    cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)[0].astype(np.float64)
+    return t * length * float(pixel_um), out
+
+
+STEP_MARGIN = 0.15
+"""Of the line's length, the part on either side of the edge left out of the step height's fit (the
+transition: the edge's defocus blur, the shape from focus's spread across it)."""
+
+
+def step_height(z, line, pixel_um: float = 1.0, *, margin: float = STEP_MARGIN) -> dict:
+    """The step a line crosses (module docstring): ``{"height_um", "uncertainty_um", "edge_um",
+    "slope", "n_lower", "n_upper", "residual_um"}``; ``height_um`` > 0 where the heights rise along
+    the line.  The edge is where the profile's smoothed slope is largest."""
+    t, p = profile(z, line, pixel_um)
+    ok = np.isfinite(p)
+    if ok.sum() < 8:
+        raise ValueError("fewer than 8 valid samples along the line")
+    pf = np.where(ok, p, np.interp(np.arange(p.size), np.flatnonzero(ok), p[ok]))
+    g = np.abs(np.gradient(cv2.GaussianBlur(pf[None], (0, 0), 1.5)[0]))
+    e = int(np.argmax(g))
+    m = max(3, int(round(margin * p.size)))
+    lower = ok & (np.arange(p.size) < e - m)
+    upper = ok & (np.arange(p.size) > e + m)
+    if lower.sum() < 3 or upper.sum() < 3:
+        raise ValueError("the edge is too near an end of the line: extend the line across it")
+    use = lower | upper
+    X = np.stack([np.ones(use.sum()), t[use], upper[use].astype(np.float64)], axis=1)
+    coef, *_ = np.linalg.lstsq(X, p[use], rcond=None)
+    res = p[use] - X @ coef
+    dof = max(int(use.sum()) - 3, 1)
+    s2 = float(res @ res) / dof
+    cov = s2 * np.linalg.inv(X.T @ X)
+    return {"height_um": float(coef[2]), "uncertainty_um": float(math.sqrt(cov[2, 2])), "edge_um": float(t[e]),
+            "slope": float(coef[1]), "n_lower": int(lower.sum()), "n_upper": int(upper.sum()),
+            "residual_um": float(math.sqrt(s2))}
+
+
+def step_height_areal(z, lower, upper, pixel_um: float = 1.0) -> dict:
+    """The height of region ``upper`` above region ``lower`` (two bool masks) with one shared
+    least-squares plane: ``{"height_um", "uncertainty_um", "n_lower", "n_upper", "residual_um"}``."""
+    z = np.asarray(z, np.float64)
+    lo, up = _valid(z, lower), _valid(z, upper)
+    if (lo & up).any():
+        raise ValueError("the two regions overlap")
+    if lo.sum() < 3 or up.sum() < 3:
+        raise ValueError("each region needs at least 3 valid pixels")
+    x, y, _ = _coords(z.shape, pixel_um)
+    use = lo | up
+    X = np.stack([np.ones(use.sum()), x[use], y[use], up[use].astype(np.float64)], axis=1)
+    coef, *_ = np.linalg.lstsq(X, z[use], rcond=None)
+    res = z[use] - X @ coef
+    s2 = float(res @ res) / max(int(use.sum()) - 4, 1)
+    cov = s2 * np.linalg.inv(X.T @ X)
+    return {"height_um": float(coef[3]), "uncertainty_um": float(math.sqrt(cov[3, 3])), "n_lower": int(lo.sum()),
+            "n_upper": int(up.sum()), "residual_um": float(math.sqrt(s2))}
