@@ -191,3 +191,48 @@ def test_step_height_on_the_simulated_chip_within_1_percent_of_the_truth(tmp_pat
     assert true == pytest.approx(120.0, rel=0.01)
     assert got["height_um"] == pytest.approx(true, rel=0.01), (got, true)
     assert 0 < got["uncertainty_um"] < 0.1
+
+
+def test_profile_parameters_of_a_sinusoid_and_its_waviness_removed():
+    """Ra = 2A/pi, Rq = A/sqrt 2, Rz = 2A of a sinusoid of wavelength well below the cut-off; a long
+    waviness (10 cut-offs) added to it is removed by the profile filter (its amplitude drops to ~0)."""
+    t = np.arange(4000) * 0.5  # 2 mm at 0.5 um
+    a, lam, lc = 1.2, 25.0, 250.0
+    rough = a * np.sin(2 * np.pi * t / lam)
+    p = M.profile_parameters(rough, 0.5, lc)
+    assert p["Ra"] == pytest.approx(2 * a / np.pi, rel=0.005) and p["Rq"] == pytest.approx(a / math.sqrt(2), rel=0.005)
+    assert p["Rz"] == pytest.approx(2 * a, rel=0.005) and p["sampling_lengths"] == 5
+    wavy = rough + 20.0 * np.sin(2 * np.pi * t / (10 * lc))
+    assert M.profile_parameters(wavy, 0.5, lc)["Rq"] == pytest.approx(a / math.sqrt(2), rel=0.02)
+    assert M.profile_parameters(wavy, 0.5)["Rq"] > 5.0  # without the filter the waviness counts
+
+
+def test_profile_along_a_line_reads_the_map():
+    x, y = _grid()
+    z = 0.1 * x + 0.2 * y
+    t, h = M.profile(z, (10, 20, 110, 20), PX)
+    assert t[-1] == pytest.approx(100 * PX) and np.allclose(h, 0.1 * (10 + t / PX) * PX + 0.2 * 20 * PX, atol=1e-4)
+
+
+def test_reconstruct_measure_puts_the_parameters_in_summary_and_report(tmp_path):
+    """hdrsff reconstruct --measure: summary.json's "metrology" is what hdrsff.metrology.measure gives on the
+    written depth.tiff and mask.png (plane removed), and report.html shows the table."""
+    import tifffile
+
+    from hdrsff.metrics import read_mask
+    from hdrsff.simulate import simulate, write_acquisition
+
+    acq = simulate("screw", height=96, width=128, n_slices=6)
+    man = write_acquisition(acq, tmp_path / "acq") / "manifest.csv"
+    p = subprocess.run([sys.executable, "-m", "hdrsff", "reconstruct", str(man), "--out", str(tmp_path / "rec"),
+                        "-q", "--measure", "--no-mesh"], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    summary = json.loads((tmp_path / "rec" / "summary.json").read_text())
+    got, px = summary["metrology"], float(summary["parameters"]["pixel_size_um"])
+    assert got["pixel_size_um"] == px
+    depth = tifffile.imread(tmp_path / "rec" / "depth.tiff")
+    want = M.measure(depth, px, read_mask(tmp_path / "rec" / "mask.png"), form="plane")
+    for k in PARAMS:
+        assert got[k] == pytest.approx(want[k], rel=1e-6), k
+    page = (tmp_path / "rec" / "report.html").read_text()
+    assert 'id="metrology"' in page and f"{got['Sa']:.5g}" in page

@@ -58,6 +58,7 @@ def reconstruct(
     no_mesh: bool = typer.Option(False, "--no-mesh", help="Do not write the surface mesh."),
     x3p: bool = typer.Option(False, "--x3p", help="Also write surface.x3p (ISO 5436-2) for metrology software."),
     no_report: bool = typer.Option(False, "--no-report", help="Do not write report.html."),
+    measure_surface: bool = typer.Option(False, "--measure", help="Add the specimen's ISO 25178-2 parameters (Sa, Sq, Sp, Sv, Sz, Ssk, Sku, Sdq, Sdr; its plane removed) to summary.json and report.html."),
     report_viewer: str = typer.Option("builtin", "--report-viewer", help="What draws report.html's plots: builtin (a small WebGL/SVG viewer inlined, ~17 kB) | plotly (plotly.js inlined, ~4.8 MB more: hover read-outs, zoom boxes, image export)."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
     fast: bool = typer.Option(False, "--fast", help="The fastest reconstruction that is still more accurate than the OpenCV pipeline: streamed, focus on the log of the merged luminance in the operator's box, the three-point running peak, no registration, segmentation, mesh or report (docs/performance.md)."),
@@ -133,7 +134,8 @@ def reconstruct(
         bar.update(task, description="writing")
         paths = pipeline.write_outputs(rec, out_dir, save_radiance=save_radiance, save_tonemapped=save_tonemapped,
                                        mesh=not no_mesh, mesh_format=mesh_format, pixel_size_um=pixel_size,
-                                       report=not no_report, x3p=x3p, report_viewer=report_viewer)
+                                       report=not no_report, x3p=x3p, report_viewer=report_viewer,
+                                       measure=measure_surface)
     if not quiet:
         s = rec.summary()["result"]
         out.print(
@@ -391,6 +393,8 @@ def measure(
     form: str = typer.Option("plane", "--form", help="Form removal: none | plane | poly2 | poly3 | sphere."),
     s_filter: Optional[float] = typer.Option(None, "--s-filter", help="S-filter nesting index, micrometres (ISO 16610-61 Gaussian: removes the smaller scales)."),
     l_filter: Optional[float] = typer.Option(None, "--l-filter", help="L-filter nesting index, micrometres (removes the longer wavelengths)."),
+    profile_line: Optional[str] = typer.Option(None, "--profile", help="Profile parameters (Ra, Rq, Rp, Rv, Rz, Rsk, Rku) along a line x0,y0,x1,y1 (pixels)."),
+    profile_cutoff: Optional[float] = typer.Option(None, "--profile-cutoff", help="With --profile: the profile Gaussian filter's cut-off, micrometres (waviness removed; Rz over 5 sampling lengths)."),
     step: Optional[str] = typer.Option(None, "--step", help="Step height along a line x0,y0,x1,y1 (pixels) that crosses one edge: both levels fitted by one line with a step (the transition left out)."),
     step_masks: Optional[str] = typer.Option(None, "--step-masks", help="Step height between two regions LOWER.png,UPPER.png (non-zero = in), with one shared plane."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the parameters as JSON."),
@@ -434,16 +438,27 @@ def measure(
     except ValueError as e:
         raise HdrsffError(f"{depth}: {e}") from None
     res["pixel_size_from"] = px_from
+    def _line(opt, text):
+        try:
+            v = [float(q) for q in text.split(",")]
+            if len(v) != 4:
+                raise ValueError
+            return v
+        except ValueError:
+            raise HdrsffError(f"{opt} {text!r}: expected x0,y0,x1,y1 in pixels") from None
+
+    if profile_line is not None:
+        try:
+            _, heights = metrology.profile(np.where(m, z, np.nan), _line("--profile", profile_line), px)
+            res["profile"] = metrology.profile_parameters(heights, px, profile_cutoff)
+        except ValueError as e:
+            raise HdrsffError(f"--profile {profile_line}: {e}") from None
+    elif profile_cutoff is not None:
+        raise HdrsffError("--profile-cutoff goes with --profile")
     steps = {}
     if step is not None:
         try:
-            line = [float(v) for v in step.split(",")]
-            if len(line) != 4:
-                raise ValueError
-        except ValueError:
-            raise HdrsffError(f"--step {step!r}: expected x0,y0,x1,y1 in pixels") from None
-        try:
-            steps["line"] = metrology.step_height(np.where(m, z, np.nan), line, px)
+            steps["line"] = metrology.step_height(np.where(m, z, np.nan), _line("--step", step), px)
         except ValueError as e:
             raise HdrsffError(f"--step {step}: {e}") from None
     if step_masks is not None:
@@ -469,6 +484,9 @@ def measure(
     t.add_column("unit")
     for k, u in units.items():
         t.add_row(k, f"{res[k]:.5g}", u)
+    if "profile" in res:
+        for k in ("Ra", "Rq", "Rp", "Rv", "Rz", "Rsk", "Rku"):
+            t.add_row(f"{k} (profile)", f"{res['profile'][k]:.5g}", "" if k in ("Rsk", "Rku") else "µm")
     for name, st in steps.items():
         t.add_row(f"step ({name})", f"{st['height_um']:.5g} ± {st['uncertainty_um']:.2g}", "µm")
     out.print(t)

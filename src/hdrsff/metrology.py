@@ -25,7 +25,13 @@ optional mask of the pixels that count (the specimen, the reliable pixels):
   transition zone left out) fitted by one least-squares line with a step, ``z = a + b t + h [t >
   t_edge]`` (a shared slope: tilt does not bias ``h``), with the standard uncertainty of ``h`` from
   the fit's residual scatter; :func:`step_height_areal` does the same between two masked regions
-  with a shared plane.
+  with a shared plane;
+* :func:`profile_parameters` -- ISO 21920-2 / ISO 4287 Ra, Rq, Rp, Rv, Rz, Rsk, Rku of a profile: its
+  least-squares line removed, then (with ``cutoff_um``) its waviness by the profile Gaussian filter
+  (the same weighting function in one dimension, normalised at the ends; half a cut-off left out at
+  each end where the profile is longer than two), Rz the mean of the
+  peak-to-valley heights of the :data:`SAMPLING_LENGTHS` sampling lengths of ``cutoff_um`` (as many
+  whole ones as the profile holds, at least one).
 """
 from __future__ import annotations
 
@@ -36,7 +42,7 @@ import numpy as np
 
 __all__ = ["FORMS", "remove_form", "gaussian_sigma_px", "gaussian_filter", "s_filter", "l_filter",
            "height_parameters", "hybrid_parameters", "measure", "profile", "step_height", "step_height_areal",
-           "STEP_MARGIN"]
+           "STEP_MARGIN", "profile_parameters", "SAMPLING_LENGTHS"]
 
 FORMS = ("none", "plane", "poly2", "poly3", "sphere")
 _ALPHA = math.sqrt(math.log(2.0) / math.pi)
@@ -267,3 +273,43 @@ def step_height_areal(z, lower, upper, pixel_um: float = 1.0) -> dict:
     cov = s2 * np.linalg.inv(X.T @ X)
     return {"height_um": float(coef[3]), "uncertainty_um": float(math.sqrt(cov[3, 3])), "n_lower": int(lo.sum()),
             "n_upper": int(up.sum()), "residual_um": float(math.sqrt(s2))}
+
+
+SAMPLING_LENGTHS = 5
+"""Sampling lengths of Rz (ISO 21920-3's default evaluation length: 5 cut-offs)."""
+
+
+def profile_parameters(heights, spacing_um: float = 1.0, cutoff_um: float | None = None) -> dict:
+    """ISO 21920-2 / 4287 parameters of a profile (module docstring): Ra, Rq, Rp, Rv, Rz (um), Rsk,
+    Rku; NaN samples are left out of the line fit and the filter."""
+    p = np.asarray(heights, np.float64).ravel()
+    ok = np.isfinite(p)
+    if ok.sum() < 4:
+        raise ValueError("fewer than 4 valid samples in the profile")
+    t = np.arange(p.size) * float(spacing_um)
+    a, b = np.polyfit(t[ok], p[ok], 1)
+    r = p - (a * t + b)
+    if cutoff_um:
+        sigma = gaussian_sigma_px(cutoff_um, spacing_um)
+        k = int(math.ceil(4.0 * sigma)) * 2 + 1
+        num = cv2.GaussianBlur(np.where(ok, r, 0.0)[None], (k, 1), sigma, borderType=cv2.BORDER_CONSTANT)[0]
+        den = cv2.GaussianBlur(ok.astype(np.float64)[None], (k, 1), sigma, borderType=cv2.BORDER_CONSTANT)[0]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            r = r - num / den
+        trim = int(round(0.5 * cutoff_um / spacing_um))  # run-in and run-out: half a cut-off each
+        if p.size > 4 * trim:
+            r, ok, p = r[trim:p.size - trim], ok[trim:p.size - trim], p[trim:p.size - trim]
+    v = r[ok]
+    v = v - v.mean()
+    rq = math.sqrt(float(np.mean(v * v)))
+    if cutoff_um:
+        n_len = max(1, min(SAMPLING_LENGTHS, int(p.size * spacing_um // cutoff_um)))
+        per = p.size // n_len
+        rz = float(np.mean([np.nanmax(r[i * per:(i + 1) * per]) - np.nanmin(r[i * per:(i + 1) * per])
+                            for i in range(n_len)]))
+    else:
+        n_len, rz = 1, float(v.max() - v.min())
+    return {"Ra": float(np.mean(np.abs(v))), "Rq": rq, "Rp": float(v.max()), "Rv": float(-v.min()), "Rz": rz,
+            "Rsk": float(np.mean(v ** 3)) / rq ** 3 if rq > 0 else 0.0,
+            "Rku": float(np.mean(v ** 4)) / rq ** 4 if rq > 0 else 0.0,
+            "sampling_lengths": n_len, "cutoff_um": cutoff_um, "length_um": float(p.size * spacing_um)}

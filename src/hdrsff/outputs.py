@@ -70,7 +70,8 @@ MESH_FACES = 2_000_000
 def write_outputs(rec, out_dir, *, save_radiance: bool = False,
                   save_tonemapped: bool = False, mesh: bool = True, mesh_format: str = "ply",
                   pixel_size_um: float | None = None, report: bool = True, x3p: bool = False,
-                  max_faces: int | None = MESH_FACES, report_viewer: str = "builtin") -> dict[str, Path]:
+                  max_faces: int | None = MESH_FACES, report_viewer: str = "builtin",
+                  measure: bool = False) -> dict[str, Path]:
     """Write the reconstruction outputs of ``formats.md`` into ``out_dir``.
 
     Each file is written under a temporary name and renamed when complete, so an existing
@@ -81,7 +82,9 @@ def write_outputs(rec, out_dir, *, save_radiance: bool = False,
     x, y, z in micrometres with ``pixel_size_um`` per pixel, coloured by the all-in-focus image,
     background masked out), ``x3p`` writes ``surface.x3p`` (ISO 5436-2) and ``report`` the
     self-contained ``report.html`` (its plots drawn by ``report_viewer``: ``"builtin"`` or ``"plotly"``,
-    :data:`hdrsff.report.VIEWERS`).  ``pixel_size_um`` None: the stack's own (its metadata:
+    :data:`hdrsff.report.VIEWERS`); ``measure`` adds the specimen's ISO 25178-2 parameters
+    (:func:`hdrsff.metrology.measure`, its plane removed) to ``summary.json`` and the report.
+    ``pixel_size_um`` None: the stack's own (its metadata:
     :attr:`hdrsff.io.Stack.pixel_size_um`), else 1; ``params`` records it and where it came from.
     Returns the paths written.
     """
@@ -134,6 +137,16 @@ def write_outputs(rec, out_dir, *, save_radiance: bool = False,
             return {"x3p": write_x3p(out / "surface.x3p", rec.depth, pixel_size_um=pixel_size_um, mask=rec.mask)}
 
         early = dict(rec.timings)  # before the jobs time themselves in
+        metro = None
+        if measure:  # ISO 25178-2 parameters of the specimen's surface, its plane removed
+            from .metrology import measure as measure_surface
+
+            t1 = time.perf_counter()
+            try:
+                metro = measure_surface(rec.depth, pixel_size_um, rec.mask, form="plane")
+            except ValueError:  # no specimen pixel to measure
+                metro = None
+            rec.timings["measure"] = time.perf_counter() - t1
 
         def report_page():
             # rendered while the files are written (its timings and summary sections are put in
@@ -143,6 +156,8 @@ def write_outputs(rec, out_dir, *, save_radiance: bool = False,
 
             t1 = time.perf_counter()
             summary = rec.summary(early)
+            if metro is not None:
+                summary["metrology"] = metro
             hdr = rec.hdr
             page = report_template(
                 depth_um=rec.depth, all_in_focus=rec.all_in_focus, reliability=rec.reliability, mask=rec.mask,
@@ -177,6 +192,8 @@ def write_outputs(rec, out_dir, *, save_radiance: bool = False,
                 summary["timings_s"] = _rounded(rec.timings)
             else:
                 summary = rec.summary()
+                if metro is not None:
+                    summary["metrology"] = metro
             summary["outputs"] = {k: p.name for k, p in paths.items()}
             if rec.hdr is not None and rec.hdr.response is not None:
                 summary["response_log_exposure"] = rec.hdr.response.log_exposure.tolist()

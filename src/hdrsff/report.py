@@ -971,6 +971,17 @@ def _render(depth, aif, rel, msk, z_um, params, timings, summary, response, brac
                          + "</div>")
         parts.append("</section>")
 
+    metro = summary.get("metrology") if isinstance(summary, dict) else None
+    if isinstance(metro, dict):
+        units = {"Sa": "µm", "Sq": "µm", "Sp": "µm", "Sv": "µm", "Sz": "µm", "Ssk": "", "Sku": "", "Sdq": "",
+                 "Sdr": "%"}
+        mrow = [[f"<td>{k}</td>", f'<td class="num">{float(metro[k]):.5g}</td>', f"<td>{u}</td>"]
+                for k, u in units.items() if isinstance(metro.get(k), (int, float))]
+        parts += ['<section id="metrology"><h2>Surface parameters</h2>', _table(mrow, ["parameter", "value", "unit"],
+                                                                                 "metrology"),
+                  f'<p class="note">ISO 25178-2, of the specimen pixels ({100 * float(metro.get("fraction_used", 0)):.1f} % '
+                  f'of the frame), form removed: {html.escape(str(metro.get("form")))}; no S- or L-filter '
+                  "(hdrsff measure depth.tiff applies them).</p></section>"]
     prow = [[f"<td><code>{html.escape(k)}</code></td>", f"<td>{_value_html(v)}</td>"] for k, v in _flatten(params)]
     parts += ['<section id="parameters"><h2>Parameters</h2>',
               _table(prow, ["parameter", "value"], "params") if prow else '<p class="note">none given</p>',
