@@ -236,3 +236,36 @@ def test_reconstruct_measure_puts_the_parameters_in_summary_and_report(tmp_path)
         assert got[k] == pytest.approx(want[k], rel=1e-6), k
     page = (tmp_path / "rec" / "report.html").read_text()
     assert 'id="metrology"' in page and f"{got['Sa']:.5g}" in page
+
+
+def test_functional_parameters_closed_forms_and_surfalize(surfaces):
+    """A plane ramp has a uniform height distribution: its material ratio curve is the equivalent
+    straight line itself (Sk = the ramp's height, Spk = Svk = 0, Smr1 = 0 %, Smr2 = 100 %); a sinusoid
+    has the material ratio curve A cos(pi mr / 100) (Sk from its line over [0, 40] %, Smr(0) = 50 %);
+    against surfalize within 1 % for Sk,
+    Smr1, Smr2 (its Spk and Svk integrate the peak and dale areas to the nearest curve sample)."""
+    x, _ = _grid()
+    ramp = 0.01 * x
+    f = M.functional_parameters(ramp)
+    assert f["Sk"] == pytest.approx(float(ramp.max() - ramp.min()), rel=0.002)
+    assert f["Spk"] < 1e-3 and f["Svk"] < 1e-3 and f["Smr1"] < 0.1 and f["Smr2"] > 99.9
+    # z = A sin(2 pi x / lambda), whole periods: the material ratio curve is A cos(pi mr / 100), steepest in
+    # its middle, so the least steep 40 % window is at an end, [0, 40] % (the first of the two); its
+    # least-squares line gives Sk = 100 |slope|
+    a = 1.5
+    _, y = _grid()
+    # a phase that changes from row to row (golden-ratio steps): the heights fill the distribution
+    # instead of repeating the 64 values of one period
+    sine = a * np.sin(2 * np.pi * x / 32.0 + 2 * np.pi * ((y / PX * 0.6180339887) % 1.0))
+    t = np.linspace(0.0, 40.0, 4001)
+    slope = np.polyfit(t, a * np.cos(np.pi * t / 100.0), 1)[0]
+    fs = M.functional_parameters(sine)
+    assert fs["Sk"] == pytest.approx(100 * abs(slope), rel=0.005)
+    assert M.material_ratio(sine, 0.0) == pytest.approx(50.0, abs=0.5)
+    surfalize = pytest.importorskip("surfalize")
+    for name in ("rough", "sinusoid", "reconstructed chip"):
+        z, px = surfaces[name]
+        mine = M.functional_parameters(z)
+        s = surfalize.Surface(z.copy(), px, px)
+        for k in ("Sk", "Smr1", "Smr2"):
+            assert mine[k] == pytest.approx(float(getattr(s, k)()), rel=0.01), (name, k)

@@ -399,8 +399,9 @@ def measure(
     step_masks: Optional[str] = typer.Option(None, "--step-masks", help="Step height between two regions LOWER.png,UPPER.png (non-zero = in), with one shared plane."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the parameters as JSON."),
 ):
-    """ISO 25178-2 areal parameters of a height map (Sa, Sq, Sp, Sv, Sz, Ssk, Sku, Sdq, Sdr) after form
-    removal and the Gaussian S- and L-filters; step heights along a line or between two regions."""
+    """ISO 25178-2 areal parameters of a height map (Sa, Sq, Sp, Sv, Sz, Ssk, Sku, Sdq, Sdr, Sk, Spk, Svk,
+    Smr1, Smr2) after form removal and the Gaussian S- and L-filters; profile parameters along a line;
+    step heights along a line or between two regions."""
     import json
 
     import numpy as np
@@ -476,7 +477,8 @@ def measure(
         res["step_height"] = steps
     from rich.table import Table
 
-    units = {"Sa": "µm", "Sq": "µm", "Sp": "µm", "Sv": "µm", "Sz": "µm", "Ssk": "", "Sku": "", "Sdq": "", "Sdr": "%"}
+    units = {"Sa": "µm", "Sq": "µm", "Sp": "µm", "Sv": "µm", "Sz": "µm", "Ssk": "", "Sku": "", "Sdq": "", "Sdr": "%",
+             "Sk": "µm", "Spk": "µm", "Svk": "µm", "Smr1": "%", "Smr2": "%"}
     t = Table(title=str(depth), caption=f"form {form}, S-filter {s_filter or '-'} µm, L-filter {l_filter or '-'} µm, "
                                        f"pixel {px:g} µm ({px_from}), {100 * res['fraction_used']:.1f} % of the pixels")
     t.add_column("parameter")

@@ -18,14 +18,19 @@ optional mask of the pixels that count (the specimen, the reliable pixels):
   averaged over its own differences) and Sdr (developed interfacial area ratio, %: every cell split
   into two triangles along each diagonal and the two areas averaged, ISO 25178-2:2021 Annex D,
   eq. D.15);
-* :func:`measure` -- all of them after the form removal and the filters, with the fraction of the
-  pixels used;
+* :func:`measure` -- the height, hybrid and functional parameters after the form removal and the
+  filters, with the fraction of the pixels used;
 * :func:`profile` -- the heights along a line, and :func:`step_height` -- the height of the step
   that a line crosses, ISO 5436-1 type A style: the two levels on either side of the edge (the
   transition zone left out) fitted by one least-squares line with a step, ``z = a + b t + h [t >
   t_edge]`` (a shared slope: tilt does not bias ``h``), with the standard uncertainty of ``h`` from
   the fit's residual scatter; :func:`step_height_areal` does the same between two masked regions
   with a shared plane;
+* :func:`material_ratio_curve` (the Abbott-Firestone curve: the height at each material ratio, from
+  the top), :func:`material_ratio` ``Smr(c)`` and :func:`functional_parameters` Sk, Spk, Svk, Smr1,
+  Smr2 (ISO 25178-2 Annex B.1 / ISO 13565-2: the 40 % window of the curve whose secant is the
+  least steep, the least-squares line over that window as the equivalent straight line, the
+  reduced peak and dale heights as the heights of triangles of the peak and dale areas);
 * :func:`profile_parameters` -- ISO 21920-2 / ISO 4287 Ra, Rq, Rp, Rv, Rz, Rsk, Rku of a profile: its
   least-squares line removed, then (with ``cutoff_um``) its waviness by the profile Gaussian filter
   (the same weighting function in one dimension, normalised at the ends; half a cut-off left out at
@@ -42,7 +47,8 @@ import numpy as np
 
 __all__ = ["FORMS", "remove_form", "gaussian_sigma_px", "gaussian_filter", "s_filter", "l_filter",
            "height_parameters", "hybrid_parameters", "measure", "profile", "step_height", "step_height_areal",
-           "STEP_MARGIN", "profile_parameters", "SAMPLING_LENGTHS"]
+           "STEP_MARGIN", "profile_parameters", "SAMPLING_LENGTHS", "material_ratio_curve", "material_ratio",
+           "functional_parameters", "EQUIVALENT_LINE_WIDTH"]
 
 FORMS = ("none", "plane", "poly2", "poly3", "sphere")
 _ALPHA = math.sqrt(math.log(2.0) / math.pi)
@@ -197,7 +203,7 @@ def measure(z, pixel_um: float = 1.0, mask=None, *, form: str = "plane", s_cutof
         res = s_filter(res, s_cutoff_um, pixel_um, m, edge=edge)
     if l_cutoff_um:
         res = l_filter(res, l_cutoff_um, pixel_um, m, edge=edge)
-    out = {**height_parameters(res, m), **hybrid_parameters(res, pixel_um, m)}
+    out = {**height_parameters(res, m), **hybrid_parameters(res, pixel_um, m), **functional_parameters(res, m)}
     out.update(fraction_used=float(m.mean()), form=form, s_filter_um=s_cutoff_um, l_filter_um=l_cutoff_um,
                pixel_size_um=float(pixel_um))
     return out
@@ -313,3 +319,47 @@ def profile_parameters(heights, spacing_um: float = 1.0, cutoff_um: float | None
             "Rsk": float(np.mean(v ** 3)) / rq ** 3 if rq > 0 else 0.0,
             "Rku": float(np.mean(v ** 4)) / rq ** 4 if rq > 0 else 0.0,
             "sampling_lengths": n_len, "cutoff_um": cutoff_um, "length_um": float(p.size * spacing_um)}
+
+
+EQUIVALENT_LINE_WIDTH = 40.0
+"""Width (material ratio, %) of the central region of the material ratio curve (ISO 25178-2 B.1)."""
+
+
+def material_ratio_curve(z, mask=None, n: int = 10_000) -> tuple[np.ndarray, np.ndarray]:
+    """``(mr_percent, height_um)``: the height at ``n`` material ratios equally spaced from 0 % (the
+    highest point) to 100 % (the lowest) -- the quantiles of the valid heights, about their mean."""
+    z = np.asarray(z, np.float64)
+    v = z[_valid(z, mask)]
+    if v.size == 0:
+        raise ValueError("no valid pixel to measure")
+    v = v - v.mean()
+    mr = np.linspace(0.0, 100.0, int(n))
+    return mr, np.quantile(v, 1.0 - mr / 100.0)
+
+
+def material_ratio(z, c_um: float, mask=None) -> float:
+    """``Smr(c)``, %: the share of the valid area at or above height ``c_um`` (about the mean)."""
+    z = np.asarray(z, np.float64)
+    v = z[_valid(z, mask)]
+    return float(np.mean(v - v.mean() >= c_um) * 100.0)
+
+
+def functional_parameters(z, mask=None) -> dict:
+    """Sk, Spk, Svk (um) and Smr1, Smr2 (%) of the valid heights (module docstring)."""
+    mr, h = material_ratio_curve(z, mask)
+    w = EQUIVALENT_LINE_WIDTH
+    starts = mr[mr <= 100.0 - w + 1e-12]
+    secant = (np.interp(starts + w, mr, h) - h[:starts.size]) / w  # negative: the curve falls
+    i0 = int(np.argmax(secant))  # the least steep; the first such window on ties
+    inside = (mr >= mr[i0] - 1e-12) & (mr <= mr[i0] + w + 1e-12)
+    slope, top = np.polyfit(mr[inside], h[inside], 1)
+    bottom = top + slope * 100.0
+    # the curve falls with mr: heights in increasing order for the interpolation
+    smr1 = float(np.interp(top, h[::-1], mr[::-1]))
+    smr2 = float(np.interp(bottom, h[::-1], mr[::-1]))
+    peak = mr <= smr1
+    dale = mr >= smr2
+    a1 = float(np.trapezoid(np.clip(h[peak] - top, 0, None), mr[peak])) if peak.sum() > 1 else 0.0
+    a2 = float(np.trapezoid(np.clip(bottom - h[dale], 0, None), mr[dale])) if dale.sum() > 1 else 0.0
+    return {"Sk": float(top - bottom), "Spk": 2.0 * a1 / smr1 if smr1 > 0 and a1 > 0 else 0.0,
+            "Svk": 2.0 * a2 / (100.0 - smr2) if smr2 < 100 and a2 > 0 else 0.0, "Smr1": smr1, "Smr2": smr2}
