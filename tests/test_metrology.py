@@ -269,3 +269,37 @@ def test_functional_parameters_closed_forms_and_surfalize(surfaces):
         s = surfalize.Surface(z.copy(), px, px)
         for k in ("Sk", "Smr1", "Smr2"):
             assert mine[k] == pytest.approx(float(getattr(s, k)()), rel=0.01), (name, k)
+
+
+def test_spatial_parameters_closed_form_and_surfalize():
+    """A sinusoid along x alone: its autocorrelation (~ cos(2 pi tx / lambda)) falls to 0.2 along x and
+    never along y: Sal is where the unbiased estimate of a row, by direct sums, falls to 0.2 (within
+    0.5 %), and Str undefined (NaN: the slowest decay lies beyond the field). Isotropic and
+    anisotropic rough surfaces: Sal and Str within 1 % of surfalize."""
+    from scipy.ndimage import gaussian_filter
+
+    x, _ = _grid()
+    lam = 32.0  # 8 whole periods
+    z = np.sin(2 * np.pi * x / lam)
+    sp = M.spatial_parameters(z, PX)
+    # the unbiased estimate of one row by direct sums (no FFT): where it falls to 0.2 of its peak
+    row = z[0] - z[0].mean()
+    r = np.array([np.mean(row[:N - k] * row[k:]) for k in range(40)])
+    k = int(np.argmax(r <= 0.2 * r[0]))
+    want = (k - 1 + (r[k - 1] - 0.2 * r[0]) / (r[k - 1] - r[k])) * PX
+    assert want == pytest.approx(lam * math.acos(0.2) / (2 * math.pi), rel=0.02)  # ~ the cosine's
+    assert sp["Sal"] == pytest.approx(want, rel=0.005)
+    assert math.isnan(sp["Str"])
+    surfalize = pytest.importorskip("surfalize")
+    rng = np.random.default_rng(1)
+    for sig in (4, (2, 10)):
+        r = gaussian_filter(rng.normal(size=(N, N)), sig)
+        mine = M.spatial_parameters(r, PX)
+        s = surfalize.Surface(r.copy(), PX, PX)
+        assert mine["Sal"] == pytest.approx(float(s.Sal()), rel=0.01)
+        assert mine["Str"] == pytest.approx(float(s.Str()), rel=0.01)
+    # a mask: the estimate over the valid pixels only
+    m = np.ones(r.shape, bool)
+    m[:, :100] = False
+    assert M.spatial_parameters(np.where(m, r, 99.0), PX, m)["Sal"] == pytest.approx(
+        M.spatial_parameters(r[:, 100:], PX)["Sal"], rel=1e-6)

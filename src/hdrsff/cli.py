@@ -397,6 +397,7 @@ def measure(
     profile_cutoff: Optional[float] = typer.Option(None, "--profile-cutoff", help="With --profile: the profile Gaussian filter's cut-off, micrometres (waviness removed; Rz over 5 sampling lengths)."),
     step: Optional[str] = typer.Option(None, "--step", help="Step height along a line x0,y0,x1,y1 (pixels) that crosses one edge: both levels fitted by one line with a step (the transition left out)."),
     step_masks: Optional[str] = typer.Option(None, "--step-masks", help="Step height between two regions LOWER.png,UPPER.png (non-zero = in), with one shared plane."),
+    spatial: bool = typer.Option(False, "--spatial", help="Also Sal and Str (the autocorrelation's fastest decay to 0.2 and its ratio to the slowest)."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the parameters as JSON."),
 ):
     """ISO 25178-2 areal parameters of a height map (Sa, Sq, Sp, Sv, Sz, Ssk, Sku, Sdq, Sdr, Sk, Spk, Svk,
@@ -435,7 +436,7 @@ def measure(
             raise HdrsffError(f"{reliability}: the reliability map's size differs from the height map's")
         m &= r >= float(min_db)
     try:
-        res = metrology.measure(z, px, m, form=form, s_cutoff_um=s_filter, l_cutoff_um=l_filter)
+        res = metrology.measure(z, px, m, form=form, s_cutoff_um=s_filter, l_cutoff_um=l_filter, spatial=spatial)
     except ValueError as e:
         raise HdrsffError(f"{depth}: {e}") from None
     res["pixel_size_from"] = px_from
@@ -484,6 +485,8 @@ def measure(
     t.add_column("parameter")
     t.add_column("value", justify="right")
     t.add_column("unit")
+    if spatial:
+        units.update(Sal="µm", Str="")
     for k, u in units.items():
         t.add_row(k, f"{res[k]:.5g}", u)
     if "profile" in res:

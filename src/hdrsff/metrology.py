@@ -31,6 +31,11 @@ optional mask of the pixels that count (the specimen, the reliable pixels):
   Smr2 (ISO 25178-2 Annex B.1 / ISO 13565-2: the 40 % window of the curve whose secant is the
   least steep, the least-squares line over that window as the equivalent straight line, the
   reduced peak and dale heights as the heights of triangles of the peak and dale areas);
+* :func:`autocorrelation` (the unbiased linear estimate: each lag divided by its number of
+  overlapping pixels) and :func:`spatial_parameters` Sal and Str (ISO 25178-2: the distance of the
+  fastest decay of the autocorrelation to ``s`` = :data:`ACF_THRESHOLD` of its peak, and that over the
+  slowest; the decay length along every direction from the centre to the edge of the region around
+  the centre where it stays above ``s``, the crossing interpolated along the ray);
 * :func:`profile_parameters` -- ISO 21920-2 / ISO 4287 Ra, Rq, Rp, Rv, Rz, Rsk, Rku of a profile: its
   least-squares line removed, then (with ``cutoff_um``) its waviness by the profile Gaussian filter
   (the same weighting function in one dimension, normalised at the ends; half a cut-off left out at
@@ -48,7 +53,7 @@ import numpy as np
 __all__ = ["FORMS", "remove_form", "gaussian_sigma_px", "gaussian_filter", "s_filter", "l_filter",
            "height_parameters", "hybrid_parameters", "measure", "profile", "step_height", "step_height_areal",
            "STEP_MARGIN", "profile_parameters", "SAMPLING_LENGTHS", "material_ratio_curve", "material_ratio",
-           "functional_parameters", "EQUIVALENT_LINE_WIDTH"]
+           "functional_parameters", "EQUIVALENT_LINE_WIDTH", "autocorrelation", "spatial_parameters", "ACF_THRESHOLD"]
 
 FORMS = ("none", "plane", "poly2", "poly3", "sphere")
 _ALPHA = math.sqrt(math.log(2.0) / math.pi)
@@ -192,10 +197,11 @@ def hybrid_parameters(z, pixel_um: float = 1.0, mask=None) -> dict:
 
 
 def measure(z, pixel_um: float = 1.0, mask=None, *, form: str = "plane", s_cutoff_um: float | None = None,
-            l_cutoff_um: float | None = None, edge: str = "normalised") -> dict:
+            l_cutoff_um: float | None = None, edge: str = "normalised", spatial: bool = False) -> dict:
     """The parameters of the scale-limited surface: ``z`` with its ``form`` removed, then the S-filter
-    (``s_cutoff_um``) and the L-filter (``l_cutoff_um``) where given; the heights and hybrid
-    parameters, the fraction of the pixels used, and the settings."""
+    (``s_cutoff_um``) and the L-filter (``l_cutoff_um``) where given; the height, hybrid and functional
+    parameters (and with ``spatial`` Sal and Str: an autocorrelation of twice the map's size, 0.3 s at
+    1024 x 768), the fraction of the pixels used, and the settings."""
     z = np.asarray(z, np.float64)
     m = _valid(z, mask)
     res, _ = remove_form(z, pixel_um, form, m)
@@ -204,6 +210,8 @@ def measure(z, pixel_um: float = 1.0, mask=None, *, form: str = "plane", s_cutof
     if l_cutoff_um:
         res = l_filter(res, l_cutoff_um, pixel_um, m, edge=edge)
     out = {**height_parameters(res, m), **hybrid_parameters(res, pixel_um, m), **functional_parameters(res, m)}
+    if spatial:
+        out.update(spatial_parameters(res, pixel_um, m))
     out.update(fraction_used=float(m.mean()), form=form, s_filter_um=s_cutoff_um, l_filter_um=l_cutoff_um,
                pixel_size_um=float(pixel_um))
     return out
@@ -363,3 +371,66 @@ def functional_parameters(z, mask=None) -> dict:
     a2 = float(np.trapezoid(np.clip(bottom - h[dale], 0, None), mr[dale])) if dale.sum() > 1 else 0.0
     return {"Sk": float(top - bottom), "Spk": 2.0 * a1 / smr1 if smr1 > 0 and a1 > 0 else 0.0,
             "Svk": 2.0 * a2 / (100.0 - smr2) if smr2 < 100 and a2 > 0 else 0.0, "Smr1": smr1, "Smr2": smr2}
+
+
+ACF_THRESHOLD = 0.2
+"""``s`` of Sal and Str (ISO 25178-3's default)."""
+
+
+def autocorrelation(z, mask=None) -> np.ndarray:
+    """The autocorrelation of the valid heights about their mean, (2H - 1, 2W - 1), lag (0, 0) at the
+    centre; each lag divided by its number of overlapping valid pixels (NaN where none)."""
+    z = np.asarray(z, np.float64)
+    m = _valid(z, mask)
+    c = np.where(m, z - z[m].mean(), 0.0)
+    h, w = z.shape
+    fh, fw = cv2.getOptimalDFTSize(2 * h - 1), cv2.getOptimalDFTSize(2 * w - 1)
+    f = np.fft.rfft2(c, (fh, fw))
+    raw = np.fft.irfft2(f * np.conj(f), (fh, fw))
+    # circular lags -> centred (2h - 1, 2w - 1): rows -(h-1)..(h-1), columns likewise
+    ri = np.r_[fh - (h - 1):fh, 0:h]
+    ci = np.r_[fw - (w - 1):fw, 0:w]
+    raw = raw[np.ix_(ri, ci)]
+    if m.all():  # the overlap of a full frame at lag (ly, lx): (h - |ly|)(w - |lx|)
+        cnt = np.outer(h - np.abs(np.arange(-(h - 1), h)), w - np.abs(np.arange(-(w - 1), w))).astype(np.float64)
+    else:
+        g = np.fft.rfft2(m.astype(np.float64), (fh, fw))
+        cnt = np.rint(np.fft.irfft2(g * np.conj(g), (fh, fw))[np.ix_(ri, ci)])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(cnt > 0.5, raw / np.maximum(cnt, 1.0), np.nan)
+
+
+def spatial_parameters(z, pixel_um: float = 1.0, mask=None, s: float = ACF_THRESHOLD) -> dict:
+    """Sal (um) and Str of the valid heights (module docstring); Str is NaN where the region around the
+    centre reaches the edge of the autocorrelation (the slowest decay lies beyond the field), Sal NaN
+    where the autocorrelation does not fall to ``s`` at all."""
+    import scipy.ndimage as ndi
+
+    acf = autocorrelation(z, mask)
+    h, w = acf.shape
+    cy, cx = h // 2, w // 2
+    thr = float(s) * acf[cy, cx]
+    above = np.nan_to_num(acf, nan=-np.inf) > thr
+    lab, _ = ndi.label(above)
+    region = lab == lab[cy, cx]
+    edge = ndi.binary_dilation(region) & ~region
+    pts = np.argwhere(edge)
+    if pts.size == 0:
+        return {"Sal": float("nan"), "Str": float("nan")}
+    touches = bool(region[0].any() or region[-1].any() or region[:, 0].any() or region[:, -1].any())
+    # along each ray from the centre to an edge pixel: the first crossing of the threshold
+    n = 256
+    t = np.linspace(0.0, 1.0, n, dtype=np.float32)
+    ys = (cy + (pts[:, 0] - cy)[:, None] * t[None]).astype(np.float32)
+    xs = (cx + (pts[:, 1] - cx)[:, None] * t[None]).astype(np.float32)
+    vals = cv2.remap(np.nan_to_num(acf, nan=0.0).astype(np.float32), xs, ys, cv2.INTER_LINEAR)
+    below = vals <= thr
+    first = np.where(below.any(axis=1), below.argmax(axis=1), n - 1)
+    j0 = np.maximum(first - 1, 0)
+    v0, v1 = vals[np.arange(len(pts)), j0], vals[np.arange(len(pts)), first]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        frac = np.where(v0 != v1, (v0 - thr) / (v0 - v1), 0.0)
+    tcross = (t[j0] + np.clip(frac, 0, 1) * (t[first] - t[j0])).astype(np.float64)
+    dist = np.hypot(pts[:, 0] - cy, pts[:, 1] - cx) * float(pixel_um) * tcross
+    sal = float(dist.min())
+    return {"Sal": sal, "Str": float("nan") if touches else sal / float(dist.max())}
