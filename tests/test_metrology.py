@@ -48,6 +48,14 @@ def test_plane_and_sphere_vanish_after_their_form_removal():
     assert M.measure(cap + plane, PX, form="poly2")["Sq"] < 0.05 * sq_plane  # a quadratic takes > 95 % of it
 
 
+def test_a_cylinder_vanishes_after_its_form_removal_along_either_axis():
+    x, y = _grid()
+    for u, c in ((y, 100.0), (x, 140.0)):  # axis along x, then along y
+        shaft = np.sqrt(300.0 ** 2 - (u - c) ** 2) - 250.0
+        assert M.measure(shaft, PX, form="plane")["Sq"] > 5.0
+        assert M.measure(shaft, PX, form="cylinder")["Sq"] < 1e-6
+
+
 def test_gaussian_noise_skewness_and_kurtosis():
     z = np.random.default_rng(0).normal(0.0, 0.3, (N, N))
     p = M.height_parameters(z)
@@ -235,7 +243,10 @@ def test_reconstruct_measure_puts_the_parameters_in_summary_and_report(tmp_path)
     for k in PARAMS:
         assert got[k] == pytest.approx(want[k], rel=1e-6), k
     page = (tmp_path / "rec" / "report.html").read_text()
-    assert 'id="metrology"' in page and f"{got['Sa']:.5g}" in page
+    assert 'id="metrology"' in page and f"{got['Sa']:.5g}" in page and 'data-plot="plot-material-ratio"' in page
+    curve = got["material_ratio_curve"]
+    assert len(curve["mr_percent"]) == 101 and curve["height_um"][0] == pytest.approx(got["Sp"], rel=1e-4)
+    assert curve["height_um"][-1] == pytest.approx(-got["Sv"], rel=1e-4)
 
 
 def test_functional_parameters_closed_forms_and_surfalize(surfaces):

@@ -390,7 +390,7 @@ def measure(
     mask: Optional[Path] = typer.Option(None, "--mask", help="Pixels that count (mask.png: non-zero = specimen)."),
     reliability: Optional[Path] = typer.Option(None, "--reliability", help="reliability.tiff: with --min-db, leave out the pixels below it."),
     min_db: Optional[float] = typer.Option(None, "--min-db", help="With --reliability: the least reliability (dB) of a pixel that counts."),
-    form: str = typer.Option("plane", "--form", help="Form removal: none | plane | poly2 | poly3 | sphere."),
+    form: str = typer.Option("plane", "--form", help="Form removal: none | plane | poly2 | poly3 | sphere | cylinder."),
     s_filter: Optional[float] = typer.Option(None, "--s-filter", help="S-filter nesting index, micrometres (ISO 16610-61 Gaussian: removes the smaller scales)."),
     l_filter: Optional[float] = typer.Option(None, "--l-filter", help="L-filter nesting index, micrometres (removes the longer wavelengths)."),
     profile_line: Optional[str] = typer.Option(None, "--profile", help="Profile parameters (Ra, Rq, Rp, Rv, Rz, Rsk, Rku) along a line x0,y0,x1,y1 (pixels)."),

@@ -55,7 +55,7 @@ __all__ = ["FORMS", "remove_form", "gaussian_sigma_px", "gaussian_filter", "s_fi
            "STEP_MARGIN", "profile_parameters", "SAMPLING_LENGTHS", "material_ratio_curve", "material_ratio",
            "functional_parameters", "EQUIVALENT_LINE_WIDTH", "autocorrelation", "spatial_parameters", "ACF_THRESHOLD"]
 
-FORMS = ("none", "plane", "poly2", "poly3", "sphere")
+FORMS = ("none", "plane", "poly2", "poly3", "sphere", "cylinder")
 _ALPHA = math.sqrt(math.log(2.0) / math.pi)
 
 
@@ -81,8 +81,10 @@ def remove_form(z, pixel_um: float = 1.0, form: str = "plane", mask=None) -> tup
     """``(residual, form_surface)``: ``z`` less its form fitted by least squares to the valid pixels.
 
     ``form``: ``"none"``, ``"plane"``, ``"poly2"`` / ``"poly3"`` (all monomials ``x^i y^j``,
-    ``i + j <= n``) or ``"sphere"`` (the algebraic sphere ``x^2 + y^2 + z^2 + a x + b y + c z + d = 0``
-    in micrometres, evaluated on the side of its centre that the data lie on).  Invalid pixels (NaN,
+    ``i + j <= n``), ``"sphere"`` (the algebraic sphere ``x^2 + y^2 + z^2 + a x + b y + c z + d = 0``
+    in micrometres, evaluated on the side of its centre that the data lie on) or ``"cylinder"`` (the
+    algebraic circle ``u^2 + z^2 + a u + c z + d = 0`` across an axis along x or along y, ``u`` the
+    other coordinate, whichever fits the better; a machined shaft or a bend under the objective).  Invalid pixels (NaN,
     outside ``mask``) get the form too and stay NaN in the residual.
     """
     z = np.asarray(z, np.float64)
@@ -94,7 +96,20 @@ def remove_form(z, pixel_um: float = 1.0, form: str = "plane", mask=None) -> tup
     if form == "none" or not m.any():
         return z.copy(), np.zeros_like(z)
     x, y, scale = _coords(z.shape, float(pixel_um))
-    if form == "sphere":
+    if form == "cylinder":
+        best = None
+        for u in (y * scale, x * scale):  # axis along x (the circle in y, z), then along y
+            A = np.stack([u[m], z[m], np.ones(m.sum())], axis=1)
+            (a, c, d), *_ = np.linalg.lstsq(A, -(u[m] ** 2 + z[m] ** 2), rcond=None)
+            u0, z0 = -a / 2, -c / 2
+            r2 = u0 * u0 + z0 * z0 - d
+            side = 1.0 if np.median(z[m]) >= z0 else -1.0
+            f = z0 + side * np.sqrt(np.maximum(r2 - (u - u0) ** 2, 0.0))
+            err = float(np.mean((z[m] - f[m]) ** 2))
+            if best is None or err < best[0]:
+                best = (err, f)
+        fit = best[1]
+    elif form == "sphere":
         X, Y = x * scale, y * scale  # micrometres
         A = np.stack([X[m], Y[m], z[m], np.ones(m.sum())], axis=1)
         rhs = -(X[m] ** 2 + Y[m] ** 2 + z[m] ** 2)

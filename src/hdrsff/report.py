@@ -981,7 +981,19 @@ def _render(depth, aif, rel, msk, z_um, params, timings, summary, response, brac
                                                                                  "metrology"),
                   f'<p class="note">ISO 25178-2, of the specimen pixels ({100 * float(metro.get("fraction_used", 0)):.1f} % '
                   f'of the frame), form removed: {html.escape(str(metro.get("form")))}; no S- or L-filter '
-                  "(hdrsff measure depth.tiff applies them).</p></section>"]
+                  "(hdrsff measure depth.tiff applies them).</p>"]
+        curve = metro.get("material_ratio_curve")
+        if isinstance(curve, dict) and curve.get("mr_percent"):
+            fig = {"data": [dict(type="scatter", x=_typed(np.asarray(curve["mr_percent"], np.float32)),
+                                 y=_typed(np.asarray(curve["height_um"], np.float32)), mode="lines",
+                                 name="material ratio curve", line=dict(color="#1f77b4", width=2))],
+                   "layout": _line_layout(xaxis=dict(title=dict(text="material ratio (%)"), range=[0, 100]),
+                                          yaxis=dict(title=dict(text="height about the mean (µm)")))}
+            parts += [_plot_block("plot-material-ratio", fig, 320),
+                      f'<p class="note">Material ratio (Abbott-Firestone) curve: the height at each share of the '
+                      f'area from the top; Sk {float(metro.get("Sk", 0)):.4g} &micro;m between Smr1 '
+                      f'{float(metro.get("Smr1", 0)):.3g} % and Smr2 {float(metro.get("Smr2", 0)):.3g} %.</p>']
+        parts.append("</section>")
     prow = [[f"<td><code>{html.escape(k)}</code></td>", f"<td>{_value_html(v)}</td>"] for k, v in _flatten(params)]
     parts += ['<section id="parameters"><h2>Parameters</h2>',
               _table(prow, ["parameter", "value"], "params") if prow else '<p class="note">none given</p>',
