@@ -22,6 +22,14 @@ def _run(args, **kw):
     return subprocess.run(CLI + [str(a) for a in args], capture_output=True, text=True, timeout=300, **kw)
 
 
+def _python(code, *args, timeout=120):
+    """Run a Python snippet in a subprocess (Micro-Manager inside), assert it exits 0, return its stdout."""
+    p = subprocess.run([sys.executable, "-c", code, *[str(a) for a in args]], capture_output=True, text=True,
+                       timeout=timeout)
+    assert p.returncode == 0, p.stderr[-3000:]
+    return p.stdout
+
+
 def _manifest(path):
     with open(path, newline="") as fh:
         return list(csv.DictReader(fh))
@@ -101,10 +109,8 @@ _LAG = textwrap.dedent('''
 
 
 def test_a_stage_that_does_not_reach_its_target_stops_the_capture_and_keeps_the_brackets(tmp_path):
-    p = subprocess.run([sys.executable, "-c", _LAG, str(tmp_path / "acq")], capture_output=True, text=True,
-                       timeout=120)
-    assert p.returncode == 0, p.stderr[-3000:]
-    assert "ERROR Z: the stage did not reach z = 30 um (it reports 20 um)" in p.stdout
+    out = _python(_LAG, tmp_path / "acq")
+    assert "ERROR Z: the stage did not reach z = 30 um (it reports 20 um)" in out
     rows = _manifest(tmp_path / "acq" / "manifest.csv")
     assert len(rows) == 6 and sorted({float(r["z_um"]) for r in rows}) == [0.0, 10.0, 20.0]  # complete brackets
     info = json.loads((tmp_path / "acq" / "acquisition.json").read_text())
@@ -304,10 +310,8 @@ _CAMERA_FAILS = textwrap.dedent('''
 
 
 def test_a_camera_that_fails_stops_the_capture_in_one_line_and_keeps_the_brackets(tmp_path):
-    p = subprocess.run([sys.executable, "-c", _CAMERA_FAILS, str(tmp_path / "acq")], capture_output=True,
-                       text=True, timeout=120)
-    assert p.returncode == 0, p.stderr[-3000:]
-    assert "ERROR Camera: the camera did not deliver a frame at z = 20 um, 4 ms (camera timed out" in p.stdout
+    out = _python(_CAMERA_FAILS, tmp_path / "acq")
+    assert "ERROR Camera: the camera did not deliver a frame at z = 20 um, 4 ms (camera timed out" in out
     assert len(_manifest(tmp_path / "acq" / "manifest.csv")) == 4  # the two complete brackets
 
 
@@ -341,8 +345,6 @@ _DISK_FULL = textwrap.dedent('''
 
 
 def test_a_full_disk_stops_the_capture_in_one_line_and_keeps_the_brackets(tmp_path):
-    p = subprocess.run([sys.executable, "-c", _DISK_FULL, str(tmp_path / "acq")], capture_output=True, text=True,
-                       timeout=120)
-    assert p.returncode == 0, p.stderr[-3000:]
-    assert "z002_e0.tif: cannot write the frame (No space left on device)" in p.stdout
+    out = _python(_DISK_FULL, tmp_path / "acq")
+    assert "z002_e0.tif: cannot write the frame (No space left on device)" in out
     assert len(_manifest(tmp_path / "acq" / "manifest.csv")) == 4
