@@ -177,9 +177,9 @@ def test_areal_step_height_between_two_regions():
 
 
 def test_step_height_on_the_simulated_chip_within_1_percent_of_the_truth(tmp_path):
-    """The die (180 um) above the leads (60 um) of the simulated chip, 512 x 384: areal step between the
-    two regions (eroded by 5 px, the edges left out) on the reconstruction, against the same on the
-    true height map: within 1 % (measured +0.62 %)."""
+    """The simulated chip, 512 x 384, areal steps between regions eroded by 5 px (the edges left out), on
+    the reconstruction against the same on the true height map: the die (180 um) above the leads
+    (60 um) within 1 % (measured +0.62 %), and above the mould within 1 %."""
     import cv2
     import warnings
 
@@ -199,6 +199,16 @@ def test_step_height_on_the_simulated_chip_within_1_percent_of_the_truth(tmp_pat
     assert true == pytest.approx(120.0, rel=0.01)
     assert got["height_um"] == pytest.approx(true, rel=0.01), (got, true)
     assert 0 < got["uncertainty_um"] < 0.1
+    # the die's own edge: the die above the mould (textureless, dark: most of it is filled), on the
+    # pixels the reconstruction marks reliable (12 % of the mould; its R test and its gates) only:
+    # measured +0.32 %.  The R test alone (reliability.tiff >= the threshold) keeps 5 times as many
+    # mould pixels and gives -3 %.
+    reliable = rec.result.reliable
+    mould = cv2.erode((np.abs(h) < 2).astype(np.uint8), k).astype(bool)
+    true = M.step_height_areal(h, mould & reliable, die & reliable, px)["height_um"]
+    got = M.step_height_areal(rec.depth, mould & reliable, die & reliable, px)
+    assert true == pytest.approx(180.0, rel=0.01)
+    assert got["height_um"] == pytest.approx(true, rel=0.01), (got, true)
 
 
 def test_profile_parameters_of_a_sinusoid_and_its_waviness_removed():
