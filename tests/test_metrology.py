@@ -252,6 +252,17 @@ def test_reconstruct_measure_puts_the_parameters_in_summary_and_report(tmp_path)
     want = M.measure(depth, px, read_mask(tmp_path / "rec" / "mask.png"), form="plane")
     for k in PARAMS:
         assert got[k] == pytest.approx(want[k], rel=1e-6), k
+    # reliable.png: the pixels whose depth was measured; measure on the specimen's measured pixels only
+    reliable = read_mask(tmp_path / "rec" / "reliable.png")
+    both = read_mask(tmp_path / "rec" / "mask.png") & reliable
+    assert 0 < reliable.mean() < 1
+    q = subprocess.run([sys.executable, "-m", "hdrsff", "measure", str(tmp_path / "rec" / "depth.tiff"),
+                        "--mask", str(tmp_path / "rec" / "mask.png"), "--mask", str(tmp_path / "rec" / "reliable.png"),
+                        "--json", str(tmp_path / "m.json")], capture_output=True, text=True, timeout=120)
+    assert q.returncode == 0, q.stderr
+    mj = json.loads((tmp_path / "m.json").read_text())
+    assert mj["fraction_used"] == pytest.approx(float(both.mean()))
+    assert mj["Sa"] == pytest.approx(M.measure(depth, px, both, form="plane")["Sa"], rel=1e-6)
     page = (tmp_path / "rec" / "report.html").read_text()
     assert 'id="metrology"' in page and f"{got['Sa']:.5g}" in page and 'data-plot="plot-material-ratio"' in page
     curve = got["material_ratio_curve"]

@@ -9,7 +9,7 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import Optional
+from typing import List, Optional
 
 import typer
 from rich.console import Console
@@ -387,7 +387,7 @@ class _FollowReconstruction:
 def measure(
     depth: Path = typer.Argument(..., help="Height map: a float TIFF in micrometres (depth.tiff)."),
     pixel_size: Optional[float] = typer.Option(None, "--pixel-size", help="Pixel size in micrometres; default: the TIFF's resolution tags (depth.tiff carries them), else summary.json beside it."),
-    mask: Optional[Path] = typer.Option(None, "--mask", help="Pixels that count (mask.png: non-zero = specimen)."),
+    mask: Optional[List[Path]] = typer.Option(None, "--mask", help="Pixels that count (non-zero): mask.png (the specimen), reliable.png (the pixels whose depth was measured, not filled); repeat to take the pixels in all of them."),
     reliability: Optional[Path] = typer.Option(None, "--reliability", help="reliability.tiff: with --min-db, leave out the pixels below it."),
     min_db: Optional[float] = typer.Option(None, "--min-db", help="With --reliability: the least reliability (dB) of a pixel that counts."),
     form: str = typer.Option("plane", "--form", help="Form removal: none | plane | poly2 | poly3 | sphere | cylinder."),
@@ -425,10 +425,11 @@ def measure(
     if (reliability is None) != (min_db is None):
         raise HdrsffError("--reliability and --min-db go together")
     m = np.ones(z.shape, bool)
-    if mask is not None:
-        mk = metrics.read_mask(mask)
+    for mask_path in mask or []:
+        mk = metrics.read_mask(mask_path)
         if mk.shape != z.shape:
-            raise HdrsffError(f"{mask}: the mask is {mk.shape[1]} x {mk.shape[0]}, the height map {z.shape[1]} x {z.shape[0]}")
+            raise HdrsffError(f"{mask_path}: the mask is {mk.shape[1]} x {mk.shape[0]}, the height map "
+                              f"{z.shape[1]} x {z.shape[0]}")
         m &= mk
     if reliability is not None:
         r = metrics.read_height_map(reliability, "reliability map")

@@ -98,6 +98,7 @@ def write_outputs(rec, out_dir, *, save_radiance: bool = False,
         "depth": out / "depth.tiff",
         "reliability": out / "reliability.tiff",
         "mask": out / "mask.png",
+        "reliable": out / "reliable.png",
         "all_in_focus": out / "all_in_focus.png",
         "summary": out / "summary.json",
     }
@@ -181,6 +182,9 @@ def write_outputs(rec, out_dir, *, save_radiance: bool = False,
             lambda: write_height_tiff(paths["depth"], rec.depth, pixel_size_um),  # float32 um, with the pixel size
             lambda: hio.write_tiff(paths["reliability"], rec.reliability, description="hdrsff reliability (dB)"),
             lambda: hio.write_png(paths["mask"], np.where(rec.mask, 255, 0).astype(np.uint8)),
+            # the pixels whose depth passed every test (the reliability threshold and the gates); the others
+            # were filled: for measurements on measured pixels only (hdrsff measure --mask reliable.png)
+            lambda: hio.write_png(paths["reliable"], np.where(rec.result.reliable, 255, 0).astype(np.uint8)),
             lambda: hio.write_png(paths["all_in_focus"], _to_uint(rec.all_in_focus, bits)),
             lambda: _write_hdr_extras(rec, out, save_radiance, save_tonemapped),
         ] + ([write_mesh_file] if mesh else []) + ([write_x3p_file] if x3p else [])
