@@ -288,11 +288,7 @@ def acquire(
         raise HdrsffError("give either --exposures MS,... or --auto-bracket")
     times = None
     if exposures is not None:
-        try:
-            times = [float(v) for v in exposures.split(",") if v.strip()]
-        except ValueError:
-            raise HdrsffError(f"--exposures {exposures!r}: expected comma-separated milliseconds, e.g. 2,8,32") \
-                from None
+        times = _milliseconds(exposures)
     if not 0 <= settle_ms < float("inf"):
         raise HdrsffError(f"--settle-ms must be a non-negative number of milliseconds, got {settle_ms}")
     if z is not None and (z_range is not None or z_step is not None):
@@ -346,6 +342,14 @@ def acquire(
             out.print(escape(f"reconstruction -> {paths['depth'].parent} (depth.tiff written "
                              f"{paths['depth'].stat().st_mtime - t_last:.2f} s after the last frame, all outputs "
                              f"{time.time() - t_last:.2f} s)"), soft_wrap=True)
+
+
+def _milliseconds(text: str) -> list[float]:
+    """``--exposures`` as a list of milliseconds."""
+    try:
+        return [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise HdrsffError(f"--exposures {text!r}: expected comma-separated milliseconds, e.g. 2,8,32") from None
 
 
 class _FollowReconstruction:
@@ -479,15 +483,14 @@ def measure(
         res["step_height"] = steps
     from rich.table import Table
 
-    units = {"Sa": "µm", "Sq": "µm", "Sp": "µm", "Sv": "µm", "Sz": "µm", "Ssk": "", "Sku": "", "Sdq": "", "Sdr": "%",
-             "Sk": "µm", "Spk": "µm", "Svk": "µm", "Smr1": "%", "Smr2": "%"}
+    units = dict(metrology.UNITS)
     t = Table(title=str(depth), caption=f"form {form}, S-filter {s_filter or '-'} µm, L-filter {l_filter or '-'} µm, "
                                        f"pixel {px:g} µm ({px_from}), {100 * res['fraction_used']:.1f} % of the pixels")
     t.add_column("parameter")
     t.add_column("value", justify="right")
     t.add_column("unit")
     if spatial:
-        units.update(Sal="µm", Str="")
+        units.update(metrology.SPATIAL_UNITS)
     for k, u in units.items():
         t.add_row(k, f"{res[k]:.5g}", u)
     if "profile" in res:
@@ -606,10 +609,7 @@ def _live_bracket(config: str, exposures: Optional[str]):
     if exposures is None:
         times, _ = auto_bracket(core, z)
     else:
-        try:
-            times = [float(v) for v in exposures.split(",") if v.strip()]
-        except ValueError:
-            raise HdrsffError(f"--exposures {exposures!r}: expected comma-separated milliseconds") from None
+        times = _milliseconds(exposures)
     if len(times) < 2:
         raise HdrsffError(f"{config}: a response needs a bracket of at least 2 exposures, got {times}")
     frames, seconds = [], []

@@ -53,7 +53,7 @@ import numpy as np
 __all__ = ["FORMS", "remove_form", "gaussian_sigma_px", "gaussian_filter", "s_filter", "l_filter",
            "height_parameters", "hybrid_parameters", "measure", "profile", "step_height", "step_height_areal",
            "STEP_MARGIN", "profile_parameters", "SAMPLING_LENGTHS", "material_ratio_curve", "material_ratio",
-           "functional_parameters", "EQUIVALENT_LINE_WIDTH", "autocorrelation", "spatial_parameters", "ACF_THRESHOLD"]
+           "functional_parameters", "EQUIVALENT_LINE_WIDTH", "UNITS", "SPATIAL_UNITS", "autocorrelation", "spatial_parameters", "ACF_THRESHOLD"]
 
 FORMS = ("none", "plane", "poly2", "poly3", "sphere", "cylinder")
 _ALPHA = math.sqrt(math.log(2.0) / math.pi)
@@ -153,12 +153,17 @@ def gaussian_filter(z, cutoff_um: float, pixel_um: float = 1.0, mask=None, *, ed
         return cv2.GaussianBlur(z, (k, k), sigma, borderType=cv2.BORDER_REFLECT)
     if edge != "normalised":
         raise ValueError(f"edge must be 'normalised' or 'reflect', not {edge!r}")
-    num = cv2.GaussianBlur(np.where(m, z, 0.0), (k, k), sigma, borderType=cv2.BORDER_CONSTANT)
-    den = cv2.GaussianBlur(m.astype(np.float64), (k, k), sigma, borderType=cv2.BORDER_CONSTANT)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        out = num / den
+    out = _normalised_blur(z, m, sigma, (k, k))
     out[~m] = np.nan
     return out
+
+
+def _normalised_blur(values: np.ndarray, valid: np.ndarray, sigma: float, ksize) -> np.ndarray:
+    """Gaussian blur over the ``valid`` samples only: the blurred values over the blurred weights."""
+    num = cv2.GaussianBlur(np.where(valid, values, 0.0), ksize, sigma, borderType=cv2.BORDER_CONSTANT)
+    den = cv2.GaussianBlur(valid.astype(np.float64), ksize, sigma, borderType=cv2.BORDER_CONSTANT)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return num / den
 
 
 def s_filter(z, cutoff_um: float, pixel_um: float = 1.0, mask=None, **kw) -> np.ndarray:
@@ -192,13 +197,12 @@ def hybrid_parameters(z, pixel_um: float = 1.0, mask=None) -> dict:
     z = np.asarray(z, np.float64)
     m = _valid(z, mask)
     d = float(pixel_um)
-    gx, gy = np.diff(z, axis=1) / d, np.diff(z, axis=0) / d
+    dzx, dzy = np.diff(z, axis=1), np.diff(z, axis=0)
     mx, my = m[:, 1:] & m[:, :-1], m[1:, :] & m[:-1, :]
     if not (mx.any() and my.any()):
         raise ValueError("too few valid neighbours for the gradient parameters")
-    sdq = math.sqrt(float(np.mean(gx[mx] ** 2)) + float(np.mean(gy[my] ** 2)))
+    sdq = math.sqrt(float(np.mean(dzx[mx] ** 2)) + float(np.mean(dzy[my] ** 2))) / d
     # a cell's area: its four corner triangles (one x edge and one y edge each) halved
-    dzx, dzy = np.diff(z, axis=1), np.diff(z, axis=0)
     ex0, ex1 = dzx[:-1, :], dzx[1:, :]  # the cell's lower and upper x edges
     ey0, ey1 = dzy[:, :-1], dzy[:, 1:]  # its left and right y edges
     dd = d * d
@@ -211,12 +215,21 @@ def hybrid_parameters(z, pixel_um: float = 1.0, mask=None) -> dict:
     return {"Sdq": sdq, "Sdr": sdr}
 
 
+UNITS = {"Sa": "µm", "Sq": "µm", "Sp": "µm", "Sv": "µm", "Sz": "µm", "Ssk": "", "Sku": "", "Sdq": "", "Sdr": "%",
+         "Sk": "µm", "Spk": "µm", "Svk": "µm", "Smr1": "%", "Smr2": "%"}
+"""The parameters of :func:`measure` and their units, in the order the tables list them (with ``spatial``
+also :data:`SPATIAL_UNITS`)."""
+SPATIAL_UNITS = {"Sal": "µm", "Str": ""}
+
+
 def measure(z, pixel_um: float = 1.0, mask=None, *, form: str = "plane", s_cutoff_um: float | None = None,
-            l_cutoff_um: float | None = None, edge: str = "normalised", spatial: bool = False) -> dict:
+            l_cutoff_um: float | None = None, edge: str = "normalised", spatial: bool = False,
+            curve_points: int | None = None) -> dict:
     """The parameters of the scale-limited surface: ``z`` with its ``form`` removed, then the S-filter
     (``s_cutoff_um``) and the L-filter (``l_cutoff_um``) where given; the height, hybrid and functional
     parameters (and with ``spatial`` Sal and Str: an autocorrelation of twice the map's size, 0.3 s at
-    1024 x 768), the fraction of the pixels used, and the settings."""
+    1024 x 768), the fraction of the pixels used, and the settings; with ``curve_points`` also the
+    material ratio curve at that many ratios (``material_ratio_curve``: ``mr_percent``, ``height_um``)."""
     z = np.asarray(z, np.float64)
     m = _valid(z, mask)
     res, _ = remove_form(z, pixel_um, form, m)
@@ -227,6 +240,9 @@ def measure(z, pixel_um: float = 1.0, mask=None, *, form: str = "plane", s_cutof
     out = {**height_parameters(res, m), **hybrid_parameters(res, pixel_um, m), **functional_parameters(res, m)}
     if spatial:
         out.update(spatial_parameters(res, pixel_um, m))
+    if curve_points:
+        mr, hc = material_ratio_curve(res, m, n=curve_points)
+        out["material_ratio_curve"] = {"mr_percent": mr.round(3).tolist(), "height_um": hc.round(5).tolist()}
     out.update(fraction_used=float(m.mean()), form=form, s_filter_um=s_cutoff_um, l_filter_um=l_cutoff_um,
                pixel_size_um=float(pixel_um))
     return out
@@ -273,15 +289,20 @@ def step_height(z, line, pixel_um: float = 1.0, *, margin: float = STEP_MARGIN) 
     if lower.sum() < 3 or upper.sum() < 3:
         raise ValueError("the edge is too near an end of the line: extend the line across it")
     use = lower | upper
-    X = np.stack([np.ones(use.sum()), t[use], upper[use].astype(np.float64)], axis=1)
-    coef, *_ = np.linalg.lstsq(X, p[use], rcond=None)
-    res = p[use] - X @ coef
-    dof = max(int(use.sum()) - 3, 1)
-    s2 = float(res @ res) / dof
+    coef, u, rms = _fit_step(np.stack([np.ones(use.sum()), t[use]], axis=1), upper[use], p[use])
+    return {"height_um": float(coef[-1]), "uncertainty_um": u, "edge_um": float(t[e]), "slope": float(coef[1]),
+            "n_lower": int(lower.sum()), "n_upper": int(upper.sum()), "residual_um": rms}
+
+
+def _fit_step(base: np.ndarray, upper: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """Least squares of ``values`` on the columns of ``base`` plus a step (1 on ``upper``): the
+    coefficients (the step last), the step's standard uncertainty and the residual's rms."""
+    X = np.column_stack([base, upper.astype(np.float64)])
+    coef, *_ = np.linalg.lstsq(X, values, rcond=None)
+    res = values - X @ coef
+    s2 = float(res @ res) / max(len(values) - X.shape[1], 1)
     cov = s2 * np.linalg.inv(X.T @ X)
-    return {"height_um": float(coef[2]), "uncertainty_um": float(math.sqrt(cov[2, 2])), "edge_um": float(t[e]),
-            "slope": float(coef[1]), "n_lower": int(lower.sum()), "n_upper": int(upper.sum()),
-            "residual_um": float(math.sqrt(s2))}
+    return coef, float(math.sqrt(cov[-1, -1])), float(math.sqrt(s2))
 
 
 def step_height_areal(z, lower, upper, pixel_um: float = 1.0) -> dict:
@@ -295,13 +316,9 @@ def step_height_areal(z, lower, upper, pixel_um: float = 1.0) -> dict:
         raise ValueError("each region needs at least 3 valid pixels")
     x, y, _ = _coords(z.shape, pixel_um)
     use = lo | up
-    X = np.stack([np.ones(use.sum()), x[use], y[use], up[use].astype(np.float64)], axis=1)
-    coef, *_ = np.linalg.lstsq(X, z[use], rcond=None)
-    res = z[use] - X @ coef
-    s2 = float(res @ res) / max(int(use.sum()) - 4, 1)
-    cov = s2 * np.linalg.inv(X.T @ X)
-    return {"height_um": float(coef[3]), "uncertainty_um": float(math.sqrt(cov[3, 3])), "n_lower": int(lo.sum()),
-            "n_upper": int(up.sum()), "residual_um": float(math.sqrt(s2))}
+    coef, u, rms = _fit_step(np.stack([np.ones(use.sum()), x[use], y[use]], axis=1), up[use], z[use])
+    return {"height_um": float(coef[-1]), "uncertainty_um": u, "n_lower": int(lo.sum()), "n_upper": int(up.sum()),
+            "residual_um": rms}
 
 
 SAMPLING_LENGTHS = 5
@@ -321,10 +338,7 @@ def profile_parameters(heights, spacing_um: float = 1.0, cutoff_um: float | None
     if cutoff_um:
         sigma = gaussian_sigma_px(cutoff_um, spacing_um)
         k = int(math.ceil(4.0 * sigma)) * 2 + 1
-        num = cv2.GaussianBlur(np.where(ok, r, 0.0)[None], (k, 1), sigma, borderType=cv2.BORDER_CONSTANT)[0]
-        den = cv2.GaussianBlur(ok.astype(np.float64)[None], (k, 1), sigma, borderType=cv2.BORDER_CONSTANT)[0]
-        with np.errstate(invalid="ignore", divide="ignore"):
-            r = r - num / den
+        r = r - _normalised_blur(r[None], ok[None], sigma, (k, 1))[0]
         trim = int(round(0.5 * cutoff_um / spacing_um))  # run-in and run-out: half a cut-off each
         if p.size > 4 * trim:
             r, ok, p = r[trim:p.size - trim], ok[trim:p.size - trim], p[trim:p.size - trim]

@@ -143,13 +143,8 @@ def write_outputs(rec, out_dir, *, save_radiance: bool = False,
             from .metrology import measure as measure_surface
 
             t1 = time.perf_counter()
-            from .metrology import material_ratio_curve, remove_form
-
             try:
-                metro = measure_surface(rec.depth, pixel_size_um, rec.mask, form="plane")
-                mr, hc = material_ratio_curve(remove_form(rec.depth, pixel_size_um, "plane", rec.mask)[0], rec.mask,
-                                              n=101)
-                metro["material_ratio_curve"] = {"mr_percent": mr.round(3).tolist(), "height_um": hc.round(5).tolist()}
+                metro = measure_surface(rec.depth, pixel_size_um, rec.mask, form="plane", curve_points=101)
             except ValueError:  # no specimen pixel to measure
                 metro = None
             rec.timings["measure"] = time.perf_counter() - t1

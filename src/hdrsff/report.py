@@ -973,8 +973,8 @@ def _render(depth, aif, rel, msk, z_um, params, timings, summary, response, brac
 
     metro = summary.get("metrology") if isinstance(summary, dict) else None
     if isinstance(metro, dict):
-        units = {"Sa": "µm", "Sq": "µm", "Sp": "µm", "Sv": "µm", "Sz": "µm", "Ssk": "", "Sku": "", "Sdq": "",
-                 "Sdr": "%", "Sk": "µm", "Spk": "µm", "Svk": "µm", "Smr1": "%", "Smr2": "%"}
+        from .metrology import UNITS as units
+
         mrow = [[f"<td>{k}</td>", f'<td class="num">{float(metro[k]):.5g}</td>', f"<td>{u}</td>"]
                 for k, u in units.items() if isinstance(metro.get(k), (int, float))]
         parts += ['<section id="metrology"><h2>Surface parameters</h2>', _table(mrow, ["parameter", "value", "unit"],
