@@ -510,18 +510,14 @@ class EstimateDepth(_WholeStack):
 def _refill_uncovered(result, coverage, z, guide, median: int) -> None:
     """Pixels that some slice never covers have no complete focus curve: marked unreliable and
     refilled, with the same fill as :func:`hdrsff.focus.depth.estimate_depth`'s."""
-    from .focus.fill import FILL_SIGMA_RANGE, fill_unreliable
-    from .focus.gates import REPICK_WEIGHT
+    from .focus.depth import fill_depth
     from .focus.zaxis import index_to_z
 
     result.reliable &= coverage
-    soft = None
     if result.repicked is not None:  # the halo re-pick's weak estimates, where covered
         result.repicked = result.repicked & coverage
-        soft = result.repicked
-    # the same fill as estimate_depth's (its range sigma: the default 0.1 pulls harder)
-    result.depth = fill_unreliable(index_to_z(result.subslice, z), result.reliable, guide,
-                                   sigma_range=FILL_SIGMA_RANGE, median=median, soft=soft, soft_weight=REPICK_WEIGHT)
+    result.depth = fill_depth(index_to_z(result.subslice, z), result.reliable, result.reliability,
+                              result.threshold_db, z, guide, median=median, soft=result.repicked, votes=coverage)
 
 
 class Fuse(_WholeStack):

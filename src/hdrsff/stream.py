@@ -578,6 +578,7 @@ class StreamDepth(Stage):
 
     def finish(self, work):
         from .focus.zaxis import index_to_z
+        from .focus.depth import fill_depth
         from .focus.fill import FILL_SIGMA_RANGE, fill_unreliable
         from .focus.reliability import _adaptive_threshold
 
@@ -629,8 +630,11 @@ class StreamDepth(Stage):
                 if n >= 3 and not o.fast:  # peaks that are a brighter neighbour's defocused edge (gates.halo)
                     reliable &= ~work.halo_state.result()
                 depth0 = index_to_z(sub, z)  # the fractional index runs along the arrival order
-                depth0 = fill_unreliable(depth0, reliable, None if o.fast else guide, median=int(o.median),
-                                         **({"sigma_range": FILL_SIGMA_RANGE} if work.adaptive else {}))
+                if work.adaptive and not o.fast:  # the batch's fill, the gated pixels voting
+                    depth0 = fill_depth(depth0, reliable, rel, thr, z, guide, median=int(o.median))
+                else:
+                    depth0 = fill_unreliable(depth0, reliable, None if o.fast else guide, median=int(o.median),
+                                             **({"sigma_range": FILL_SIGMA_RANGE} if work.adaptive else {}))
                 work.threshold = thr
         work.depth0, work.rel, work.reliable, work.sub, work.idx = depth0, rel, reliable, sub, idx
         return []

@@ -645,3 +645,38 @@ def test_clear_end_peaks_are_reliable_whatever_their_fit_error(monkeypatch):
     assert not r.reliable[flat].any()
     monkeypatch.setattr(D, "END_CLEAR", np.inf)  # without the rule: the cusps are unreliable
     assert not estimate_depth(vol, None, **kw).reliable[cusp].any()
+
+
+def test_fill_consistent_follows_gated_pixels_that_agree_and_ignores_false_peaks():
+    """Gated pixels vote in the fill where their depth agrees with their neighbourhood: in a hole over
+    a dome the fill from its rim alone is flat (two slices too low at the top) and the votes of the
+    gated pixels bring it towards the dome, while scattered false peaks 6 slices off do not pull it
+    up; a coherent area of false peaks, which disagrees with its surroundings as a whole, keeps no
+    vote at all."""
+    from hdrsff.focus.fill import fill_consistent
+
+    h, w = 64, 160
+    yy, xx = np.mgrid[:h, :w].astype(np.float32)
+    r2 = (xx - 48) ** 2 + (yy - 32) ** 2
+    truth = np.where(r2 < 28 ** 2, 10 - r2 / 300, 10 - 28 ** 2 / 300).astype(np.float32)  # slices, step 1
+    rng = np.random.default_rng(0)
+    depth = truth + rng.normal(0, 0.05, truth.shape).astype(np.float32)
+    dome = r2 <= 26 ** 2
+    false = dome & (rng.random(truth.shape) < 0.2)
+    depth[false] += 6.0
+    block = (np.abs(yy - 32) < 12) & (np.abs(xx - 130) < 12)  # a smooth area of false peaks on the flat part
+    depth[block] += 4.0 + (xx[block] - 130) / 40
+    rel = ~dome & ~block
+    cand = dome | block
+    plain = fill_unreliable(depth, rel)
+    got = fill_consistent(depth, rel, cand, 1.0)
+    hole = dome & ~false
+    e_plain = np.sqrt(np.mean((plain - truth)[hole] ** 2))
+    e_got = np.sqrt(np.mean((got - truth)[hole] ** 2))
+    assert e_plain > 1.5
+    assert e_got < 0.6 * e_plain
+    assert np.all((got - truth)[dome] < 0.1)  # the false peaks above do not lift the fill over the dome
+    np.testing.assert_allclose(got[block], plain[block], atol=1e-3)  # the false area has no vote
+    np.testing.assert_array_equal(got[rel], depth[rel])
+    # without candidates it is the plain fill
+    np.testing.assert_array_equal(fill_consistent(depth, rel, np.zeros_like(rel), 1.0), plain)

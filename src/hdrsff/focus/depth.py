@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import peak as _peak
-from .fill import FILL_SIGMA_RANGE, _median, fill_unreliable
+from .fill import FILL_SIGMA_RANGE, _median, fill_consistent, fill_unreliable
 from .gates import (BIMODAL_RATIO, END_CLEAR, END_PROMINENCE, HALO_CONTRAST, HALO_DRIFT, HALO_MARGIN, PEAK_FLOOR_DB,
                     REPICK_WEIGHT, _apply_gates, _end_clear, _halo_state, _median_and_bimodal, _repick)
 from .peak import _fit
@@ -57,6 +57,7 @@ __all__ = [
     "interpolate_peak",
     "reliability",
     "fill_unreliable",
+    "fill_depth",
     "estimate_depth",
     "aggregate_focus",
     "edge_aware_volume",
@@ -186,8 +187,7 @@ def _finish(volume, z, index, *, interpolation, window, median, threshold_db, fi
     # 5. the depth, and the fill of the unreliable pixels
     depth = index_to_z(sub, zz)
     if fill:
-        depth = fill_unreliable(depth, reliable, guide, sigma_range=FILL_SIGMA_RANGE, median=median,
-                                soft=repicked, soft_weight=REPICK_WEIGHT)
+        depth = fill_depth(depth, reliable, r, thr, zz, guide, median=median, soft=repicked)
     else:
         depth = _median(depth, median)
     return DepthResult(
@@ -202,6 +202,21 @@ def _finish(volume, z, index, *, interpolation, window, median, threshold_db, fi
         threshold_db=thr,
         repicked=repicked,
     )
+
+
+def fill_depth(depth, reliable, r, threshold, z, guide=None, *, median: int = 0, soft=None, votes=None):
+    """The fill of :func:`estimate_depth`: the unreliable pixels of ``depth`` from the reliable ones
+    (:func:`hdrsff.focus.fill.fill_consistent`, range sigma :data:`FILL_SIGMA_RANGE`), the pixels whose
+    reliability ``r`` passed ``threshold`` but a gate removed voting where they agree with their
+    neighbours (only within ``votes`` when given), the halo re-pick's ``soft`` pixels with
+    :data:`REPICK_WEIGHT`; then the ``median``."""
+    zz = np.asarray(z, np.float64)
+    dz = float(np.median(np.abs(np.diff(zz)))) if zz.size >= 2 else 1.0
+    cand = (np.asarray(r) >= threshold) & ~np.asarray(reliable, bool)
+    if votes is not None:
+        cand &= votes
+    return fill_consistent(depth, reliable, cand, dz, guide, sigma_range=FILL_SIGMA_RANGE, median=median,
+                           soft=soft, soft_weight=REPICK_WEIGHT)
 
 
 def _fit_reliability(volume, index, fit, window, threshold_db, keep: bool, first: dict, *, z_fit,

@@ -14,12 +14,30 @@ import numpy as np
 
 from .._threads import parallel
 
-__all__ = ["FILL_SIGMA_RANGE", "fill_unreliable"]
+__all__ = ["FILL_SIGMA_RANGE", "CONSISTENT_WEIGHT", "CONSISTENT_TOLERANCE", "CONSISTENT_AGREEMENT", "CONSISTENT_PASSES",
+           "fill_unreliable",
+           "fill_consistent"]
 
 
 FILL_SIGMA_RANGE = 0.3
 """Range sigma of the guided fill in :func:`hdrsff.focus.depth.estimate_depth` (fraction of the guide's
 1-99 % range; :func:`fill_unreliable`'s own default is 0.1)."""
+
+
+CONSISTENT_WEIGHT = 0.05
+"""Largest confidence with which a gated pixel's own depth enters the fill (:func:`fill_consistent`)."""
+
+CONSISTENT_TOLERANCE = 2.5
+"""Slices: the width of the agreement between a gated pixel's own depth and the fill around it
+(:func:`fill_consistent`)."""
+
+CONSISTENT_AGREEMENT = 0.5
+"""A connected area of gated pixels votes only where more than this share of it agrees with the fill from
+the reliable pixels (within :data:`CONSISTENT_TOLERANCE`); all of it agreeing: full weight."""
+
+CONSISTENT_PASSES = 2
+"""Fills after the first in :func:`fill_consistent`, each weighting the gated pixels by their agreement
+with the one before."""
 
 
 def _median(img: np.ndarray, size: int) -> np.ndarray:
@@ -157,13 +175,13 @@ def fill_unreliable(
         Smallest range weight (keeps the result defined when no coarse neighbour is similar).
     median : int
         Side of a final median filter (0: none).
-    soft : (H, W) bool array, optional
+    soft : (H, W) bool or float array, optional
         Pixels whose depth is a weak estimate (e.g. :func:`hdrsff.focus.gates.halo_repick`'s): they enter the pull
         *and* the finest push with confidence ``soft_weight`` instead of 0, so they decide a hole
         that no reliable pixel reaches, while among reliable pixels they are outvoted; their value
-        is blended, not kept.
+        is blended, not kept.  A float array gives every pixel its own confidence (0: not soft).
     soft_weight : float
-        Confidence of the ``soft`` pixels, in ``(0, 1)``.
+        Confidence of the ``soft`` pixels, in ``(0, 1)``, when ``soft`` is a bool array.
 
     Returns
     -------
@@ -178,10 +196,14 @@ def fill_unreliable(
     h, w = d_in.shape
     sft = None
     if soft is not None:
-        sft = np.asarray(soft, bool)
-        if sft.shape != rel.shape:
-            raise ValueError(f"soft {sft.shape} must have the depth's shape {rel.shape}")
-        sft = sft & ~rel & np.isfinite(d_in)
+        soft = np.asarray(soft)
+        if soft.shape != rel.shape:
+            raise ValueError(f"soft {soft.shape} must have the depth's shape {rel.shape}")
+        if soft.dtype == bool:
+            soft_w = np.where(soft, np.float32(min(max(float(soft_weight), 1e-6), 1.0)), np.float32(0))
+        else:
+            soft_w = np.clip(np.nan_to_num(soft.astype(np.float32)), 0.0, 1.0)
+        sft = (soft_w > 0) & ~rel & np.isfinite(d_in)
         if not sft.any():
             sft = None
         elif not rel.any():  # only weak estimates: they are all there is
@@ -200,9 +222,8 @@ def fill_unreliable(
         c *= np.clip(np.asarray(weights, np.float32), 1e-6, 1.0)
     w0 = rel.astype(np.float32)  # confidence at the finest level of the push
     if sft is not None:
-        sw0 = np.float32(min(max(float(soft_weight), 1e-6), 1.0))
-        c[sft] = sw0
-        w0[sft] = sw0
+        c[sft] = soft_w[sft]
+        w0[sft] = soft_w[sft]
     g = None if guide is None else _scaled_guide(guide, (h, w), sigma_range)
     x = _push_pull(d, c, w0, g, np.float32(floor))
     x = np.where(rel, d, x).astype(np.float32)
@@ -246,3 +267,62 @@ def _push_pull(d: np.ndarray, c: np.ndarray, w0: np.ndarray, g, fl: np.float32) 
         wl = ws[lev] if lev > 0 else w0
         x = (wl * xs[lev] + (1 - wl) * up).astype(np.float32)
     return x
+
+
+def fill_consistent(depth, reliable, candidates, step: float, guide=None, *, sigma_range: float = 0.1,
+                    median: int = 0, soft=None, soft_weight: float = 0.1, weight: float = CONSISTENT_WEIGHT,
+                    tolerance: float = CONSISTENT_TOLERANCE, agreement: float = CONSISTENT_AGREEMENT,
+                    passes: int = CONSISTENT_PASSES) -> np.ndarray:
+    """:func:`fill_unreliable`, with the gated pixels that agree with their neighbourhood as weak votes.
+
+    A gate (the halo gate above all) removes whole areas whose focus curves passed the fit test,
+    and on many specimens most of them peak where the surface is: the rim of an embossed letter,
+    the walls of a chip's steps.  A fill from the reliable pixels alone then smooths the surface
+    across them.  Here the ``candidates`` (those gated pixels) vote, weakly and only where they
+    agree with their surroundings:
+
+    1. ``f``: the fill from the reliable (and ``soft``) pixels alone;
+    2. every connected area (8-neighbours) of candidates gets the factor
+       ``clip((a - agreement) / (1 - agreement), 0, 1)`` where ``a`` is the share of its pixels
+       within ``tolerance * step`` of ``f``: an area of false peaks (a defocused highlight's
+       ring, which can be smooth and coherent) disagrees as a whole and keeps no vote, even
+       where its border happens to meet the fill;
+    3. ``passes`` times, every candidate enters :func:`fill_unreliable` as a soft pixel with
+       confidence ``weight * factor * exp(-(d - f)^2 / (2 (tolerance step)^2))``, ``f`` the
+       previous fill.
+
+    Reliable pixels keep their depth; ``soft`` pixels (bool) keep at least ``soft_weight``.  The
+    validation table (``docs/validation.md``) has the effect on every scene with truth.
+    """
+    d = np.asarray(depth, np.float32)
+    rel = np.asarray(reliable, bool)
+    cand = np.asarray(candidates, bool) & ~rel & np.isfinite(d)
+    base = None
+    if soft is not None:
+        base = np.where(np.asarray(soft, bool), np.float32(soft_weight), np.float32(0))
+    f = fill_unreliable(d, rel, guide, sigma_range=sigma_range, soft=base)
+    if cand.any() and rel.any():
+        tol = max(float(tolerance) * float(step), 1e-12)
+        factor = _area_agreement(cand, np.abs(d - f) < tol, float(agreement))
+        s2 = np.float32(-0.5 / tol ** 2)
+        for _ in range(int(passes)):
+            w = np.zeros(d.shape, np.float32)
+            diff = d[cand] - f[cand]
+            w[cand] = np.float32(weight) * factor[cand] * np.exp(s2 * diff * diff)
+            if base is not None:
+                np.maximum(w, base, out=w)
+            f = fill_unreliable(d, rel, guide, sigma_range=sigma_range, soft=w)
+    return _median(f, median)
+
+
+def _area_agreement(cand: np.ndarray, agrees: np.ndarray, agreement: float) -> np.ndarray:
+    """float32 per pixel: ``clip((a - agreement) / (1 - agreement), 0, 1)`` of the connected area of
+    ``cand`` it lies in, ``a`` the share of that area's pixels where ``agrees``; 0 off ``cand``."""
+    n, lab = cv2.connectedComponents(cand.astype(np.uint8), connectivity=8)
+    flat = lab.ravel()
+    count = np.bincount(flat, minlength=n).astype(np.float64)
+    good = np.bincount(flat, weights=(agrees & cand).ravel().astype(np.float64), minlength=n)
+    share = good / np.maximum(count, 1)
+    fac = np.clip((share - agreement) / max(1.0 - agreement, 1e-12), 0.0, 1.0).astype(np.float32)
+    fac[0] = 0.0  # label 0: the pixels that are no candidate
+    return fac[lab]
