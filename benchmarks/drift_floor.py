@@ -11,8 +11,9 @@ script measures what the drift scenes themselves allow, three ways:
 2. **registration given**: the pipeline at its defaults, with the registration replaced by the one
    ECC (OpenCV ``findTransformECC``, affine) finds between every drift frame and its still twin
    (what the registration would be with the still stack to compare against);
-3. **the still twin moved by us**: the still frames warped (Lanczos) by the registration the pipeline
-   found on the drift scene, then reconstructed at defaults: the loss of one resampling of the data.
+3. **the still twin moved by us**: the still frames warped (bilinear, as a renderer moves an image; Lanczos
+   rings at the chip's clipped highlights and breaks its brackets) by the registration the pipeline found
+   on the drift scene, then reconstructed at defaults: the loss of one resampling of the data.
 
 Run: ``.venv/bin/python benchmarks/drift_floor.py [--scenes letter,chip]`` (about 1 minute).
 """
@@ -106,7 +107,7 @@ def floor(still: Path, drift: Path) -> dict:
                     k = zs.index(float(r["z_um"]))
                     im = cv2.imread(str(still / r["file"]), cv2.IMREAD_UNCHANGED)
                     moved = cv2.warpAffine(im.astype(np.float32), found[k].astype(np.float32),
-                                           (im.shape[1], im.shape[0]), flags=cv2.INTER_LANCZOS4,
+                                           (im.shape[1], im.shape[0]), flags=cv2.INTER_LINEAR,
                                            borderMode=cv2.BORDER_REFLECT)
                     info = np.iinfo(im.dtype)
                     cv2.imwrite(str(tmp / f"f{i:03d}.png"), np.clip(np.round(moved), info.min, info.max).astype(im.dtype))
