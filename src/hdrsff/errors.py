@@ -18,3 +18,11 @@ class InputError(HdrsffError):
         self.problem = problem
         where = self.path if row is None else f"{self.path}, row {row}"
         super().__init__(f"{where}: {problem}")
+
+
+class Cancelled(Exception):
+    """Raised by a progress callback to stop a reconstruction (a viewer's Cancel button).
+
+    The runner stops its threads before letting it through (:func:`hdrsff.runner.run`); not an
+    :class:`HdrsffError`: nothing is wrong with the input.
+    """

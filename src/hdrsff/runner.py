@@ -56,6 +56,10 @@ class Stage:
         """The input has ended: do what is left and return the last items."""
         return []
 
+    def abort(self, work: "Work") -> None:
+        """The run stops on an exception (an error, or a progress callback's
+        :class:`hdrsff.errors.Cancelled`): stop any thread this stage left running."""
+
     def __repr__(self) -> str:
         return f"{type(self).__name__}()"
 
@@ -102,12 +106,16 @@ def run(stages: Iterable[Stage], work: Work, items: Iterable = (), *, threaded: 
     ``threaded=False``: in this thread, each item through the stages one after the other.
     ``threaded=True``: every per-slice stage (``whole_stack`` False, ``threads >= 1``) on
     ``threads`` threads of its own, the items kept in order; whole-stack stages, and per-slice
-    stages with ``threads = 0``, in this thread.  An exception in any stage is raised here.
+    stages with ``threads = 0``, in this thread.  An exception in any stage is raised here, once
+    every stage's :meth:`Stage.abort` has stopped its threads.  In this thread, ``work.progress(name,
+    k, n)`` is called as whole-stack stage ``k`` of ``n`` starts: the progress of a batch run, and
+    the point where a callback's :class:`hdrsff.errors.Cancelled` stops it between stages.
     """
+    stages = list(stages)
     flow: Iterator = iter(items)
     pool = None
     try:
-        for st in stages:
+        for k, st in enumerate(stages):
             if st.background:
                 flow = _drained(flow)
                 if pool is None:
@@ -116,11 +124,15 @@ def run(stages: Iterable[Stage], work: Work, items: Iterable = (), *, threaded: 
             elif threaded and not st.whole_stack and st.threads >= 1:
                 flow = _on_threads(st, work, flow)
             else:
-                flow = _inline(st, work, flow)
+                flow = _inline(st, work, flow, k, len(stages))
         for _ in flow:
             pass
         for _st, fut in work.background:
             fut.result()
+    except BaseException:
+        for st in stages:
+            st.abort(work)
+        raise
     finally:
         if pool is not None:
             pool.shutdown(wait=True)
@@ -133,10 +145,11 @@ def _drained(flow: Iterator) -> Iterator:
     return iter(())
 
 
-def _inline(st: Stage, work: Work, flow: Iterator) -> Iterator:
+def _inline(st: Stage, work: Work, flow: Iterator, k: int, n: int) -> Iterator:
     if st.whole_stack:
         for _ in flow:  # every earlier stage ends before this one starts
             pass
+        work.progress(st.name or type(st).__name__.lower(), k, n)
     else:
         for item in flow:
             yield from st.push(work, item)

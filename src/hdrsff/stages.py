@@ -207,6 +207,9 @@ class Calibrate(_WholeStack):
 
     name = "calibrate"
 
+    def abort(self, work):
+        _stop_reader(work)
+
     def finish(self, work):
         stack, o = work.stack, work.options
         work.brackets = [None] * stack.n_slices
