@@ -532,6 +532,19 @@ def _pixel_size_of(path: Path) -> tuple[float | None, str | None]:
 
 
 @app.command()
+def view(out_dir: Path = typer.Argument(..., help="Output folder of `hdrsff reconstruct`.")):
+    """Open an output folder in napari: depth, all-in-focus, reliability, mask, the 3-D surface."""
+    try:
+        import napari  # noqa: F401 - the extra's presence
+
+        from .napari._view import view as open_in_napari
+    except ImportError:
+        err.print("hdrsff view needs the napari extra: pip install 'hdrsff[napari]'", markup=False)
+        raise typer.Exit(1)
+    open_in_napari(out_dir)
+
+
+@app.command()
 def calibrate(
     stack: Optional[Path] = typer.Argument(None, help="CSV manifest (or folder) with exposure brackets; or --config for a live bracket."),
     out_csv: Path = typer.Option(..., "--out", "-o", help="Response CSV to write (a PNG plot goes beside it)."),
