@@ -48,12 +48,12 @@ def run_reconstruction(source: str, z_step: float | None, options: ReconstructOp
         return Outcome(error=str(e))
 
 
-def save_outputs(rec, out_dir) -> dict:
-    """The output folder of ``hdrsff reconstruct`` at its defaults
-    (:func:`hdrsff.outputs.write_outputs`, as the CLI calls it)."""
+def save_outputs(rec, out_dir, pixel_size_um: float | None = None) -> dict:
+    """The output folder of ``hdrsff reconstruct`` (:func:`hdrsff.outputs.write_outputs`, as the CLI
+    calls it at its defaults; ``pixel_size_um``: its ``--pixel-size``)."""
     from ..outputs import write_outputs
 
-    return write_outputs(rec, out_dir)
+    return write_outputs(rec, out_dir, pixel_size_um=pixel_size_um)
 
 
 class _Bridge(QObject):
@@ -87,13 +87,15 @@ class ReconstructWidget(Container):
         self.segment = CheckBox(text="segment the specimen", value=DEFAULTS.segment)
         self.grabcut = CheckBox(text="refine the mask with GrabCut", value=DEFAULTS.grabcut)
         self.z_step = FloatSpinBox(label="z step (µm, 0: the files')", min=0.0, max=1e6, step=0.1, value=0.0)
+        self.pixel_size = FloatSpinBox(label="pixel size (µm, 0: the files')", min=0.0, max=1e4, step=0.01,
+                                       value=0.0)
         self.run_button = PushButton(text="Run")
         self.cancel_button = PushButton(text="Cancel", enabled=False)
         self.progress = ProgressBar(label="progress", min=0, max=1, value=0)
         self.status = Label(value="")
         self.save_button = PushButton(text="Save all outputs…", enabled=False)
         self.extend([self.stack, self.focus, self.window, self.tonemap, self.method, self.align, self.align_model,
-                     self.segment, self.grabcut, self.z_step, self.run_button, self.cancel_button, self.progress,
+                     self.segment, self.grabcut, self.z_step, self.pixel_size, self.run_button, self.cancel_button, self.progress,
                      self.status, self.save_button])
         self.run_button.changed.connect(self.run)
         self.cancel_button.changed.connect(self.cancel)
@@ -181,11 +183,15 @@ class ReconstructWidget(Container):
 
     def show_result(self, rec):
         """The reconstruction's layers, replacing those of an earlier run."""
-        for data, kwargs, kind in _layers.reconstruction_layers(rec):
+        for data, kwargs, kind in _layers.reconstruction_layers(rec, self.pixel_size_um()):
             name = kwargs["name"]
             if name in self.viewer.layers:
                 self.viewer.layers.remove(name)
             getattr(self.viewer, f"add_{kind}")(data, **kwargs)
+
+    def pixel_size_um(self) -> float | None:
+        """The pixel size given (µm), or None: the stack's metadata's (else 1 µm)."""
+        return float(self.pixel_size.value) or None
 
     # ---- save ----------------------------------------------------------------------------
     def _ask_save(self, *_):
@@ -199,11 +205,11 @@ class ReconstructWidget(Container):
         """Write the last reconstruction's output folder as the CLI does, in a thread worker (returned)."""
         from napari.qt.threading import create_worker
 
-        rec = self.rec
+        rec, px = self.rec, self.pixel_size_um()
 
         def work():
             try:
-                save_outputs(rec, out_dir)
+                save_outputs(rec, out_dir, px)
                 return None
             except HdrsffError as e:
                 return str(e)
