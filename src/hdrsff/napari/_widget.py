@@ -18,8 +18,11 @@ from magicgui.widgets import CheckBox, ComboBox, Container, FloatSpinBox, Label,
 from qtpy.QtCore import QObject, Signal
 
 from . import _layers
+from ..align import MODELS
 from ..errors import Cancelled, HdrsffError
+from ..focus import OPERATORS
 from ..options import METHODS, ReconstructOptions
+from ..tonemap import TONEMAPPERS
 
 DEFAULTS = ReconstructOptions()
 
@@ -62,12 +65,6 @@ class _Bridge(QObject):
     progressed = Signal(str, int, int)
 
 
-def _choices(module: str, attr: str) -> tuple:
-    import importlib
-
-    return tuple(getattr(importlib.import_module(module), attr))
-
-
 class ReconstructWidget(Container):
     """Reconstruct the selected stack layer with the chosen options; the results as layers."""
 
@@ -75,14 +72,14 @@ class ReconstructWidget(Container):
         super().__init__(labels=True)
         self.viewer = napari_viewer
         self.stack = ComboBox(label="stack", choices=self._stack_layers)
-        self.focus = ComboBox(label="focus operator", choices=_choices("hdrsff.focus", "OPERATORS"),
+        self.focus = ComboBox(label="focus operator", choices=OPERATORS,
                               value=DEFAULTS.focus)
         self.window = SpinBox(label="window (px)", min=1, max=101, step=2, value=DEFAULTS.window)
-        self.tonemap = ComboBox(label="tone mapper", choices=_choices("hdrsff.tonemap", "TONEMAPPERS"),
+        self.tonemap = ComboBox(label="tone mapper", choices=TONEMAPPERS,
                                 value=DEFAULTS.tonemap)
         self.method = ComboBox(label="method", choices=METHODS, value=DEFAULTS.method)
         self.align = CheckBox(text="align the slices", value=DEFAULTS.align)
-        self.align_model = ComboBox(label="alignment model", choices=_choices("hdrsff.align", "MODELS"),
+        self.align_model = ComboBox(label="alignment model", choices=MODELS,
                                     value=DEFAULTS.align_model)
         self.segment = CheckBox(text="segment the specimen", value=DEFAULTS.segment)
         self.grabcut = CheckBox(text="refine the mask with GrabCut", value=DEFAULTS.grabcut)
