@@ -880,18 +880,19 @@ def _cap_malloc_arenas() -> None:
         pass
 
 
-def _click_exception() -> type:
-    """click's ``ClickException`` (usage errors: an unknown option, a missing argument): from
-    click, or from the copy that typer >= 0.20 carries instead of depending on click."""
-    try:
-        from click.exceptions import ClickException
-    except ImportError:
-        try:
-            from typer._click.exceptions import ClickException
-        except ImportError:  # pragma: no cover - neither layout
-            return ()
-    return ClickException
+def _click_exception() -> tuple:
+    """click's ``ClickException`` (usage errors: an unknown option, a missing argument): from the
+    copy that typer >= 0.20 carries instead of depending on click, and from click itself, each
+    where installed (both may be: napari brings click beside typer's copy)."""
+    import importlib
 
+    found = []
+    for name in ("typer._click.exceptions", "click.exceptions"):
+        try:
+            found.append(importlib.import_module(name).ClickException)
+        except ImportError:
+            pass
+    return tuple(found)
 
 if __name__ == "__main__":
     run()
