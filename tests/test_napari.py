@@ -277,6 +277,26 @@ def test_cancel_stops_the_worker_early_and_adds_nothing(screw, viewer, qtbot):
     assert _hdrsff_threads() == []
 
 
+def test_a_bad_option_or_a_vanished_frame_is_a_notification_not_a_traceback(screw, viewer, qtbot, tmp_path,
+                                                                           monkeypatch):
+    import napari.utils.notifications as notifications
+
+    from hdrsff.napari._widget import ReconstructWidget
+
+    said = []
+    monkeypatch.setattr(notifications, "show_error", said.append)
+    folder = shutil.copytree(screw[0], tmp_path / "acq")
+    viewer.open(str(folder / "manifest.csv"), plugin="hdrsff")
+    widget = ReconstructWidget(viewer)
+    widget.window.value = 4
+    assert widget.run() is None and said == ["--window must be a positive odd number of pixels, got 4"]
+    widget.window.value = 9
+    next((folder / "frames").iterdir()).unlink()  # gone since the stack was opened
+    _run(widget, qtbot)
+    assert widget.status.value == "failed" and len(said) == 2 and "\n" not in said[1]
+    assert str(folder / "manifest.csv") in said[1] and widget.run_button.enabled
+
+
 def test_the_manifest_gives_napari_the_reader_writer_and_both_widgets(display):
     import npe2
 

@@ -72,15 +72,12 @@ class ReconstructWidget(Container):
         super().__init__(labels=True)
         self.viewer = napari_viewer
         self.stack = ComboBox(label="stack", choices=self._stack_layers)
-        self.focus = ComboBox(label="focus operator", choices=OPERATORS,
-                              value=DEFAULTS.focus)
+        self.focus = ComboBox(label="focus operator", choices=OPERATORS, value=DEFAULTS.focus)
         self.window = SpinBox(label="window (px)", min=1, max=101, step=2, value=DEFAULTS.window)
-        self.tonemap = ComboBox(label="tone mapper", choices=TONEMAPPERS,
-                                value=DEFAULTS.tonemap)
+        self.tonemap = ComboBox(label="tone mapper", choices=TONEMAPPERS, value=DEFAULTS.tonemap)
         self.method = ComboBox(label="method", choices=METHODS, value=DEFAULTS.method)
         self.align = CheckBox(text="align the slices", value=DEFAULTS.align)
-        self.align_model = ComboBox(label="alignment model", choices=MODELS,
-                                    value=DEFAULTS.align_model)
+        self.align_model = ComboBox(label="alignment model", choices=MODELS, value=DEFAULTS.align_model)
         self.segment = CheckBox(text="segment the specimen", value=DEFAULTS.segment)
         self.grabcut = CheckBox(text="refine the mask with GrabCut", value=DEFAULTS.grabcut)
         self.z_step = FloatSpinBox(label="z step (µm, 0: the files')", min=0.0, max=1e6, step=0.1, value=0.0)
@@ -92,8 +89,8 @@ class ReconstructWidget(Container):
         self.status = Label(value="")
         self.save_button = PushButton(text="Save all outputs…", enabled=False)
         self.extend([self.stack, self.focus, self.window, self.tonemap, self.method, self.align, self.align_model,
-                     self.segment, self.grabcut, self.z_step, self.pixel_size, self.run_button, self.cancel_button, self.progress,
-                     self.status, self.save_button])
+                     self.segment, self.grabcut, self.z_step, self.pixel_size, self.run_button, self.cancel_button,
+                     self.progress, self.status, self.save_button])
         self.run_button.changed.connect(self.run)
         self.cancel_button.changed.connect(self.cancel)
         self.save_button.changed.connect(self._ask_save)
@@ -144,6 +141,7 @@ class ReconstructWidget(Container):
         self.worker = create_worker(run_reconstruction, layer.metadata["hdrsff_source"], z_step, opts, progress,
                                     _start_thread=False)
         self.worker.returned.connect(self._finished)
+        self.worker.errored.connect(self._crashed)  # napari notifies the error itself
         self._busy(True, "reconstructing…")
         self.worker.start()
         return self.worker
@@ -177,6 +175,9 @@ class ReconstructWidget(Container):
             self.show_result(outcome.rec)
             self.progress.value = self.progress.max
             self._busy(False, "done")
+
+    def _crashed(self, _error):
+        self._busy(False, "failed")
 
     def show_result(self, rec):
         """The reconstruction's layers, replacing those of an earlier run."""
@@ -213,6 +214,7 @@ class ReconstructWidget(Container):
 
         worker = create_worker(work, _start_thread=False)
         worker.returned.connect(self._saved)
+        worker.errored.connect(self._crashed)
         self._busy(True, f"writing {out_dir}…")
         self.cancel_button.enabled = False
         worker.start()
