@@ -383,9 +383,12 @@ def test_hdrsff_view_opens_the_output_folder_s_layers(cli_out, viewer):
     from hdrsff.napari import _layers
     from hdrsff.napari._view import show_outputs
 
+    from hdrsff.napari._reader import layers_of
+
     added = show_outputs(viewer, cli_out)
     names = [ly.name for ly in added]
     assert names == [_layers.ALL_IN_FOCUS, _layers.RELIABILITY, _layers.DEPTH, _layers.MASK, _layers.SURFACE]
+    assert [kw["name"] for _d, kw, _k in layers_of(cli_out)[0]] == names  # the reader opens it the same way
     depth = viewer.layers[_layers.DEPTH]
     assert np.array_equal(depth.data, tifffile.imread(cli_out / "depth.tiff"))
     assert tuple(depth.scale) == (_pixel_size_of(cli_out / "depth.tiff")[0],) * 2

@@ -13,7 +13,8 @@ installed with the ``napari`` extra (``pip install 'hdrsff[napari]'``):
 * widget "Measure" (:mod:`._measure`): the height profile along a line of a Shapes layer, its Ra,
   Rq, Rz and step height (:mod:`hdrsff.metrology`).
 
-The layers themselves are built by the pure functions of :mod:`._layers`.  ``napari`` is always
+``hdrsff view OUT_DIR`` opens an output folder (:mod:`._view`).  The layers themselves are built by
+the pure functions of :mod:`._layers`.  ``napari`` is always
 imported absolutely (this package's name does not shadow it).
 """
 from __future__ import annotations

@@ -65,6 +65,6 @@ def open_stack(path: Path, z_step: float | None = None):
     try:
         return hio.load_stack(path, z_step=z_step), False
     except InputError as e:
-        if z_step is not None or "step" not in e.problem:
+        if z_step is not None or "--z-step" not in e.problem:  # the readers ask for the step so
             raise
     return hio.load_stack(path, z_step=ASSUMED_Z_STEP), True
