@@ -170,6 +170,7 @@ def display():
     pytest.importorskip("napari")
     os.environ.setdefault("LIBGL_ALWAYS_SOFTWARE", "1")
     if os.environ.get("DISPLAY"):
+        _qt_starts()
         return os.environ["DISPLAY"]
     xvfb = shutil.which("Xvfb")
     if xvfb is None:
@@ -186,7 +187,20 @@ def display():
         proc.kill()
         pytest.skip("Xvfb did not start")
     os.environ["DISPLAY"] = f":{number}"
+    _qt_starts()
     return os.environ["DISPLAY"]
+
+
+def _qt_starts() -> None:
+    """Skip, saying why, where Qt cannot open the display (a missing xcb library would otherwise
+    abort this process): a QApplication started once in a child process first."""
+    import sys
+
+    r = subprocess.run([sys.executable, "-c", "from qtpy.QtWidgets import QApplication; QApplication([])"],
+                       capture_output=True, text=True, timeout=60)
+    if r.returncode != 0:
+        last = (r.stderr.strip().splitlines() or ["no message"])[-1]
+        pytest.skip(f"Qt cannot start on the virtual display (the Qt xcb libraries: .ci/run installs them): {last}")
 
 
 def _die_with_parent() -> None:
