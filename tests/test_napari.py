@@ -135,6 +135,21 @@ def test_the_reader_opens_each_input_kind_with_the_stack_s_shape_and_scale(screw
         np.testing.assert_array_equal(np.asarray(data[k]), np.stack(stack.read_slice(k)).squeeze(), err_msg=kind)
 
 
+def test_a_colour_stack_and_its_all_in_focus_open_as_rgb(viewer, tmp_path):
+    from hdrsff.napari import _layers
+    from hdrsff.napari._reader import layers_of
+
+    acq = simulate("letter", height=48, width=64, n_slices=5, seed=2, colour=True)
+    manifest = write_acquisition(acq, tmp_path / "c") / "manifest.csv"
+    (data, kw, _kind), = layers_of(manifest)[0]
+    assert data.shape == (5, len(acq.exposures_s), 48, 64, 3) and kw["rgb"] and len(kw["scale"]) == 4
+    stack_layer = viewer.add_image(data, **kw)
+    assert stack_layer.rgb and stack_layer.ndim == 4
+    rec = hdrsff.reconstruct(manifest)
+    aif = next(d for d, k, _t in _layers.reconstruction_layers(rec) if k["name"] == _layers.ALL_IN_FOCUS)
+    assert aif.shape == (48, 64, 3) and np.array_equal(aif, rec.all_in_focus)
+
+
 def test_the_writer_round_trips_the_depth_as_a_float32_height_tiff(tmp_path):
     from hdrsff.cli import _pixel_size_of
     from hdrsff.napari._writer import write_depth
