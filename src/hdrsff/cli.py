@@ -532,6 +532,19 @@ def _pixel_size_of(path: Path) -> tuple[float | None, str | None]:
 
 
 @app.command()
+def view(out_dir: Path = typer.Argument(..., help="Output folder of `hdrsff reconstruct`.")):
+    """Open an output folder in napari: depth, all-in-focus, reliability, mask, the 3-D surface."""
+    try:
+        import napari  # noqa: F401 - the extra's presence
+
+        from .napari._view import view as open_in_napari
+    except ImportError:
+        err.print("hdrsff view needs the napari extra: pip install 'hdrsff[napari]'", markup=False)
+        raise typer.Exit(1)
+    open_in_napari(out_dir)
+
+
+@app.command()
 def calibrate(
     stack: Optional[Path] = typer.Argument(None, help="CSV manifest (or folder) with exposure brackets; or --config for a live bracket."),
     out_csv: Path = typer.Option(..., "--out", "-o", help="Response CSV to write (a PNG plot goes beside it)."),
@@ -867,18 +880,19 @@ def _cap_malloc_arenas() -> None:
         pass
 
 
-def _click_exception() -> type:
-    """click's ``ClickException`` (usage errors: an unknown option, a missing argument): from
-    click, or from the copy that typer >= 0.20 carries instead of depending on click."""
-    try:
-        from click.exceptions import ClickException
-    except ImportError:
-        try:
-            from typer._click.exceptions import ClickException
-        except ImportError:  # pragma: no cover - neither layout
-            return ()
-    return ClickException
+def _click_exception() -> tuple:
+    """click's ``ClickException`` (usage errors: an unknown option, a missing argument): from the
+    copy that typer >= 0.20 carries instead of depending on click, and from click itself, each
+    where installed (both may be: napari brings click beside typer's copy)."""
+    import importlib
 
+    found = []
+    for name in ("typer._click.exceptions", "click.exceptions"):
+        try:
+            found.append(importlib.import_module(name).ClickException)
+        except ImportError:
+            pass
+    return tuple(found)
 
 if __name__ == "__main__":
     run()
