@@ -48,6 +48,30 @@ def colour():
 # ---------------------------------------------------------------------------------------------------
 # Debevec & Malik
 # ---------------------------------------------------------------------------------------------------
+def test_debevec_narrow_radiance_span_gets_a_smoother_curve(grey, monkeypatch):
+    """A scene of one radiance level (0.3 decades, 1 stop) under a bracket 2 stops apart ties the curve
+    only at clusters of values a step apart: without the raised smoothness a wave of the bracket's
+    period fits as well (0.12-0.13 stops); with it the curve is within 0.03 stops.  A scene that
+    spans the bracket (the ``grey`` ramp, 3.5 decades) keeps the plain smoothness."""
+    import hdrsff.response.debevec as db
+
+    times = bracket_times(5, 2.0)
+    truth = GREY.true_log_exposure()
+    for e_max in (700 / 40, 700 / 10):
+        stacks = make_stacks(GREY, make_scene(decades=0.3, highlight=1.0, seed=3, e_max=e_max), times)
+        lo, hi = observed_range(stacks)
+        err = rms_stops(calibrate_debevec(stacks, times).log_exposure, truth, lo, hi)[0]
+        with monkeypatch.context() as m:
+            m.setattr(db, "NARROW_SPAN", 0.0)
+            plain = rms_stops(calibrate_debevec(stacks, times).log_exposure, truth, lo, hi)[0]
+        assert err <= 0.03 and plain >= 0.1, (e_max, err, plain)
+    wide, wtimes = grey[0], grey[1]
+    with monkeypatch.context() as m:
+        m.setattr(db, "NARROW_SPAN", 0.0)
+        plain = calibrate_debevec(wide, wtimes).log_exposure
+    np.testing.assert_array_equal(calibrate_debevec(wide, wtimes).log_exposure, plain)
+
+
 def test_debevec_grey_recovers_true_curve(grey):
     stacks, times, truth, (lo, hi) = grey
     r = calibrate_debevec(stacks, times)

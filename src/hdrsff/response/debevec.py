@@ -14,10 +14,14 @@ import numpy as np
 from .curve import Response, enforce_monotone
 from .gsolve import _gsolve
 from .logslope import _gsolve_slope, _held_out_cost
-from .sampling import _as_stacks, select_samples
+from .sampling import _as_stacks, hat_weights, select_samples
 
 DEFAULT_SMOOTHNESS = 10.0
 DEFAULT_DEBEVEC_SAMPLES = 2000
+
+NARROW_SPAN = 2.0
+"""Exposure steps: where the samples' log radiance spans (5-95 %) fewer than this many steps of the
+bracket, the smoothness is raised by ``(NARROW_SPAN * step / span)^2`` (:func:`_span_factor`)."""
 
 LACK_OF_FIT = 1.8
 """``model="auto"``: the log-slope curve is taken unless its data cost (Debevec's weighted consistency
@@ -107,7 +111,41 @@ def calibrate_debevec(stacks, exposures_s, *, smoothness=None, n_samples=None, s
         if cost_smooth <= LACK_OF_FIT * cost_free:
             return Response(enforce_monotone(np.stack(smooth, axis=1)), method="slope")
         return Response(enforce_monotone(np.stack(free, axis=1)), method="debevec")
-    solve = {"debevec": lambda zc: _gsolve(zc, lt, lam),
-             "slope": lambda zc: _gsolve_slope(zc, lt, lam)}[model]
-    g = np.stack([solve(z[..., c]) for c in channels], axis=1)
+    solve = {"debevec": lambda zc, lm: _gsolve(zc, lt, lm),
+             "slope": lambda zc, lm: _gsolve_slope(zc, lt, lm)}[model]
+    g = np.stack([solve(z[..., c], lam) for c in channels], axis=1)
+    if model == "debevec":
+        factor = _span_factor(z, lt, g)
+        if factor > 1.0:
+            g = np.stack([solve(z[..., c], lam * factor) for c in channels], axis=1)
     return Response(enforce_monotone(g), method="debevec")
+
+
+def _span_factor(z: np.ndarray, log_t: np.ndarray, g: np.ndarray) -> float:
+    """How much smoother the curve must be where the samples hold too narrow a range of radiance.
+
+    The data rows tie ``g`` at the values one radiance takes in the bracket's exposures, so where
+    every sample's radiance lies within less than about one exposure step of the others (a plane
+    of one albedo under even light) they fix ``g`` only at a few clusters of values a step apart,
+    and any wave with the bracket's period between them fits as well: the simulator's slanted
+    plane (samples over 1.3 stops, steps of 2) came out with a +-0.2 stop wave, 0.094 stops RMS.
+    The curve's shape between the clusters then comes from the prior alone, which must outweigh
+    the noise: the smoothness is multiplied by ``(NARROW_SPAN * step / span)^2`` where the 5-95 %
+    span of the samples' log radiance (from ``g``) is below :data:`NARROW_SPAN` exposure steps
+    (there: 9.8, and the wave 0.094 -> 0.011 stops); elsewhere the factor is 1 (every other scene
+    we validate spans 5.5 stops or more)."""
+    w = hat_weights()
+    zc = z[..., 0]
+    lt = np.asarray(log_t, np.float64)
+    wz = w[zc]
+    lne = (wz * (g[zc, 0] - lt)).sum(axis=1) / np.maximum(wz.sum(axis=1), 1e-12)
+    used = wz.sum(axis=1) > 0
+    steps = np.diff(np.sort(lt, axis=1), axis=1)
+    steps = steps[steps > 1e-9]
+    if used.sum() < 10 or steps.size == 0:
+        return 1.0
+    span = float(np.subtract(*np.percentile(lne[used], [95, 5])))
+    step = float(np.median(steps))
+    if span >= NARROW_SPAN * step:
+        return 1.0
+    return float((NARROW_SPAN * step / max(span, 0.05 * step)) ** 2)
