@@ -11,7 +11,7 @@ setup: $(STAMP)
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e ".[test,acquire]"
+	$(PY) -m pip install -q -e ".[test,acquire,dask]"
 	touch $(STAMP)
 
 # the package's bytecode, as `pip install` writes it for an installed package (an editable checkout

@@ -789,6 +789,89 @@ def evaluate(
     out.print(f"error map: {png}", markup=False)
 
 
+# ---- mosaics and batches on Dask (hdrsff.mosaic) ------------------------------------------------
+def _dask_client(scheduler: Optional[str], workers: Optional[int]):
+    """The Dask client of --scheduler / --workers (None: --workers 0, every task in this process)."""
+    if not scheduler and workers == 0:
+        return None
+    from .mosaic.tasks import make_client
+
+    return make_client(scheduler, workers)
+
+
+def _tile_options(focus: str, window: int, response_method: str):
+    from .options import ReconstructOptions
+
+    return ReconstructOptions(focus=focus, window=window, response_method=response_method).checked_batch()
+
+
+@app.command()
+def mosaic(
+    manifest: Path = typer.Argument(..., help="Mosaic manifest: file,z_um,exposure_s,x_um,y_um (one tile per stage position)."),
+    out_dir: Path = typer.Option(..., "--out", "-o", help="Output folder: mosaic.ome.zarr, summary.json, report.html, tiles/."),
+    pixel_um: Optional[float] = typer.Option(None, "--pixel-um", help="Pixel size on the specimen (um); default: the stacks' metadata."),
+    scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Address of a running Dask scheduler (tcp://host:8786)."),
+    workers: Optional[int] = typer.Option(None, "--workers", help="Start a LocalCluster of N worker processes (default 2; 0: no Dask, tiles in turn)."),
+    focus: str = typer.Option("SML", "--focus", help="Focus-measure operator."),
+    window: int = typer.Option(9, "--window", help="Focus-measure window side in pixels (odd)."),
+    response: Optional[Path] = typer.Option(None, "--response", help="Saved response curve CSV (skip calibration)."),
+    response_method: str = typer.Option("debevec", "--response-method", help="Response calibration method."),
+    max_shift: int = typer.Option(12, "--max-shift", help="Largest stage error between neighbours (px) the registration searches."),
+    resume: bool = typer.Option(False, "--resume", help="Reuse the tiles an earlier run in --out finished."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Recompute every tile and replace the outputs in --out."),
+):
+    """Reconstruct an XY mosaic: every tile a Dask task, registered, blended, written as OME-Zarr."""
+    from .mosaic import run_mosaic
+    from .mosaic.tasks import close_client
+
+    opts = _tile_options(focus, window, response_method)
+    client = _dask_client(scheduler, workers)
+    try:
+        r = run_mosaic(manifest, out_dir, pixel_um=pixel_um, client=client, options=opts, resume=resume,
+                       overwrite=overwrite, response=response, max_shift_px=max_shift)
+    finally:
+        close_client(client)
+    s = r.summary
+    seam = s["seams"]["step_rms_um"]
+    out.print(f"{len(s['tiles'])} tiles -> {escape(str(out_dir / 'mosaic.ome.zarr'))} ({s['field_px'][1]} x "
+              f"{s['field_px'][0]} px); seam step RMS "
+              f"{'n/a' if seam is None else f'{seam:.3g} um'}; {s['timings_s']['total']:.1f} s", soft_wrap=True)
+    for e in s["errors"]:
+        err.print(f"skipped: {escape(e)}", soft_wrap=True)
+
+
+@app.command()
+def batch(
+    manifests: List[Path] = typer.Argument(..., help="Stacks (manifests, folders, TIFF, OME-Zarr): one task each."),
+    out_dir: Path = typer.Option(..., "--out", "-o", help="Output folder: <name>/ per stack and summary.csv."),
+    scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Address of a running Dask scheduler."),
+    workers: Optional[int] = typer.Option(None, "--workers", help="Start a LocalCluster of N worker processes (default 2; 0: no Dask)."),
+    focus: str = typer.Option("SML", "--focus", help="Focus-measure operator."),
+    window: int = typer.Option(9, "--window", help="Focus-measure window side in pixels (odd)."),
+    response_method: str = typer.Option("debevec", "--response-method", help="Response calibration method."),
+    report: bool = typer.Option(False, "--report", help="Also write each stack's report.html."),
+    resume: bool = typer.Option(False, "--resume", help="Skip the stacks an earlier run in --out finished."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Recompute every stack in --out."),
+):
+    """Reconstruct many stacks, one Dask task each, with a CSV of their summaries."""
+    from .mosaic.batch import run_batch
+    from .mosaic.tasks import close_client
+
+    opts = _tile_options(focus, window, response_method)
+    client = _dask_client(scheduler, workers)
+    try:
+        rows = run_batch([str(m) for m in manifests], out_dir, client=client, options=opts, resume=resume,
+                         overwrite=overwrite, report=report)
+    finally:
+        close_client(client)
+    bad = [r for r in rows if str(r["ok"]) != "True"]
+    out.print(f"{len(rows) - len(bad)} of {len(rows)} stacks -> {escape(str(out_dir / 'summary.csv'))}", soft_wrap=True)
+    for r in bad:
+        err.print(f"failed: {escape(r['error'])}", soft_wrap=True)
+    if bad:
+        raise typer.Exit(1 if len(bad) == len(rows) else 0)
+
+
 def main(argv=None):
     """Console entry point: run the typer app, turning user errors into one line."""
     import warnings

@@ -41,6 +41,14 @@ def read_manifest(path, *, min_slices: int = MIN_SLICES) -> Stack:
         without exposure times; and without a row: an unreadable or empty manifest, fewer than 3
         slices.
     """
+    path, header, header_line, records = _manifest_records(path)
+    cols = _manifest_columns(path, header, header_line)
+    return stack_of_records(path, cols, records, min_slices=min_slices)
+
+
+def _manifest_records(path):
+    """``(path, header, header_line, records)`` of a CSV manifest: its header cells and line, and
+    ``(line, cells)`` for every non-blank row (cells whitespace-trimmed)."""
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "no such file" if not path.exists() else "is not a file")
@@ -67,7 +75,13 @@ def read_manifest(path, *, min_slices: int = MIN_SLICES) -> Stack:
         raise InputError(path, f"is not valid CSV ({err})", row=reader.line_num) from None
     if header is None:
         raise InputError(path, "empty manifest: no header and no image rows")
-    cols = _manifest_columns(path, header, header_line)
+    return path, header, header_line, records
+
+
+def stack_of_records(path: Path, cols: dict, records, *, min_slices: int = MIN_SLICES) -> Stack:
+    """The :class:`Stack` of the manifest rows ``records`` (``(line, cells)``), ``cols`` the
+    column indices (:func:`_manifest_columns`): the body of :func:`read_manifest`, shared with the
+    mosaic manifest's reader (one stack per stage position)."""
     if not records:
         raise InputError(path, "empty manifest: a header but no image rows")
 
@@ -134,11 +148,12 @@ def _manifest_path(base: Path, name: str) -> Path:
     return img
 
 
-def _manifest_columns(path, header, line) -> dict[str, int]:
+def _manifest_columns(path, header, line, extra: tuple = ()) -> dict[str, int]:
+    """The index of each known column (``file``, ``z_um``, ``exposure_s`` and ``extra``)."""
     names = [h.lower() for h in header]
     cols: dict[str, int] = {}
     for i, n in enumerate(names):
-        if n in ("file", "z_um", "exposure_s"):
+        if n in ("file", "z_um", "exposure_s") + tuple(extra):
             if n in cols:
                 raise InputError(path, f"column '{n}' appears twice in the header", row=line)
             cols[n] = i
