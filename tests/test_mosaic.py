@@ -272,11 +272,11 @@ def test_tiled_field_equals_untiled(tmp_path, client):
     acq = simulate("screw", height=384, width=512, n_slices=8, exposures=EXPOSURES, seed=2)
     src = write_acquisition(acq, tmp_path / "field") / "manifest.csv"
     step = float(np.diff(acq.z_um).mean())
-    d0, r0, _ = reconstruct_untiled(src)
-    d1, r1, _ = reconstruct_tiled(src, block=256, client=client)  # 2 x 2 blocks on the 2 workers
+    d0, r0, a0 = reconstruct_untiled(src)
+    d1, r1, a1 = reconstruct_tiled(src, block=160, client=client)  # 3 x 4 blocks on the 2 workers
     print(f"tiled vs untiled: max |depth| {np.abs(d1 - d0).max() / step:.2e} z-steps")
     assert np.abs(d1 - d0).max() <= 1e-4 * step
-    assert np.abs(r1 - r0).max() <= 1e-3
+    assert np.abs(r1 - r0).max() <= 1e-4 and np.abs(a1 - a0).max() <= 1e-6
     # the depth is not trivially equal: it follows the truth (no refill here: judged by the median)
     err = np.median(np.abs(d0 - acq.height_um)) / step
     print(f"untiled median |error| {err:.3f} z-steps")

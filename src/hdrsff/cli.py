@@ -950,17 +950,17 @@ def _cap_malloc_arenas() -> None:
         pass
 
 
-def _click_exception() -> type:
-    """click's ``ClickException`` (usage errors: an unknown option, a missing argument): from
-    click, or from the copy that typer >= 0.20 carries instead of depending on click."""
-    try:
-        from click.exceptions import ClickException
-    except ImportError:
+def _click_exception() -> tuple:
+    """The ``ClickException`` classes (usage errors: an unknown option, a missing argument): the copy
+    that typer >= 0.20 carries instead of depending on click, and click's own where it is installed
+    (Dask's dependency): typer raises the one it uses."""
+    found = []
+    for mod in ("typer._click.exceptions", "click.exceptions"):
         try:
-            from typer._click.exceptions import ClickException
-        except ImportError:  # pragma: no cover - neither layout
-            return ()
-    return ClickException
+            found.append(__import__(mod, fromlist=["ClickException"]).ClickException)
+        except (ImportError, AttributeError):
+            continue
+    return tuple(found)
 
 
 if __name__ == "__main__":

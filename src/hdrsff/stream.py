@@ -218,7 +218,7 @@ def _follow_groups(src: Path, *, z_step, bracket, pattern):
 
 
 def reconstruct_stream(slices: Iterable, options: "ReconstructOptions | None" = None, *, progress=None, source=None,
-                       **overrides):
+                       log_white: float | None = None, **overrides):
     """Depth, reliability and the all-in-focus image from slices that arrive one at a time.
 
     Parameters
@@ -259,6 +259,9 @@ def reconstruct_stream(slices: Iterable, options: "ReconstructOptions | None" = 
     progress : callable(stage, done, total), optional
     source : path, optional
         What the slices came from (for ``summary.json``).
+    log_white : float, optional
+        The fast preset's white luminance (:class:`hdrsff.tonemap.local.StreamingLog`), instead of
+        the first slice's: the blocks of one field (:mod:`hdrsff.mosaic.tiled`) share the field's.
 
     Returns
     -------
@@ -282,6 +285,7 @@ def reconstruct_stream(slices: Iterable, options: "ReconstructOptions | None" = 
     opts = ReconstructOptions.of(options, **overrides).checked_stream()
     work = Work(opts, progress)
     work.source = source
+    work.log_white = log_white
     _stream_state(work)
     run([
         Arrive(),        # each slice numbered as it arrives (the reading pulled on a thread of its own)
@@ -429,6 +433,7 @@ class ToneMapSlice(Stage):
 
         if work.options.fast:  # the fast preset: the log of the luminance
             self.tm = StreamingLog()
+            self.tm.white = getattr(work, "log_white", None)
             return
         # the first look: the slices that the z-smoothing's look-ahead holds back anyway before the
         # first slice comes out (its `delay`, 4 slices), so the statistics see 5 slices at no latency.

@@ -14,6 +14,8 @@ map).  The options are those of the ``--fast`` preset, whose tone mapping is per
 """
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 __all__ = ["TILED_DTYPE", "tiled_options", "margin_px", "reconstruct_block", "reconstruct_tiled",
@@ -51,16 +53,17 @@ def _block_slices(stack, ys: slice, xs: slice):
                        [f.exposure_s for f in sl.frames], list(sl.frames))
 
 
-def reconstruct_block(yy: np.ndarray, xx: np.ndarray, source=None, options=None) -> np.ndarray:
+def reconstruct_block(yy: np.ndarray, xx: np.ndarray, source=None, options=None, log_white=None) -> np.ndarray:
     """The :data:`TILED_DTYPE` result of the window of ``source`` whose pixel rows and columns are
-    ``yy`` and ``xx`` (a block of the coordinate grids, margins included)."""
+    ``yy`` and ``xx`` (a block of the coordinate grids, margins included); ``log_white``: the
+    field's white (:func:`_field_constants`)."""
     from ..io import load_stack, to_gray
     from ..stream import reconstruct_stream
 
     ys = slice(int(yy.min()), int(yy.max()) + 1)
     xs = slice(int(xx.min()), int(xx.max()) + 1)
     with load_stack(source) as stack:
-        rec = reconstruct_stream(_block_slices(stack, ys, xs), options, source=source)
+        rec = reconstruct_stream(_block_slices(stack, ys, xs), options, source=source, log_white=log_white)
     out = np.empty(yy.shape, TILED_DTYPE)
     out["depth"] = rec.depth
     out["reliability"] = rec.reliability
@@ -78,18 +81,41 @@ def reconstruct_tiled(source, options=None, *, block: int = 512, response=None, 
 
     from ..io import load_stack
 
-    with load_stack(source) as stack:
-        H, W = stack.height, stack.width
-        if response is None and stack.is_hdr and np.dtype(stack.dtype).itemsize == 1:
-            response = _field_response(stack, options)
+    H, W, response, white = _field_constants(source, options, response)
     opts = tiled_options(options, response)
     m = margin_px(opts)
     yy, xx = da.meshgrid(da.arange(H, chunks=block, dtype=np.int32), da.arange(W, chunks=block, dtype=np.int32),
                          indexing="ij")
     res = da.map_overlap(reconstruct_block, yy, xx, depth=m, boundary="none", trim=True, dtype=TILED_DTYPE,
-                         source=str(source), options=opts)
+                         source=str(source), options=opts, log_white=white)
     arr = client.compute(res).result() if client is not None else res.compute()
     return arr["depth"], arr["reliability"], arr["all_in_focus"]
+
+
+def _field_constants(source, options, response):
+    """What every block must share, from the whole field: its size, the camera response (given, or
+    calibrated once) and the fast preset's white (:class:`hdrsff.tonemap.local.StreamingLog` on the
+    first slice's merged radiance, as the in-memory run sets it; None for single frames)."""
+    from ..io import load_stack
+    from ..merge import merge_bracket
+    from ..response import Response
+    from ..tonemap.local import StreamingLog
+
+    with load_stack(source) as stack:
+        hdr8 = stack.is_hdr and np.dtype(stack.dtype).itemsize == 1
+        if isinstance(response, (str, Path)):
+            response = Response.from_csv(response)
+        if response is None and hdr8:
+            response = _field_response(stack, options)
+        white = None
+        if stack.is_hdr:
+            first = stack.slices[0]
+            rad = merge_bracket(np.stack(stack.read_slice(0)), [f.exposure_s for f in first.frames],
+                                response if hdr8 else None).radiance
+            tm = StreamingLog()
+            tm.push(rad)
+            white = tm.white
+        return stack.height, stack.width, response, white
 
 
 def _field_response(stack, options):
@@ -107,10 +133,7 @@ def reconstruct_untiled(source, options=None, *, response=None):
     """The same reconstruction on the whole field at once, in memory: what the tiled path must equal."""
     from ..io import load_stack
 
-    with load_stack(source) as stack:
-        H, W = stack.height, stack.width
-        if response is None and stack.is_hdr and np.dtype(stack.dtype).itemsize == 1:
-            response = _field_response(stack, options)
+    H, W, response, white = _field_constants(source, options, response)
     yy, xx = np.meshgrid(np.arange(H, dtype=np.int32), np.arange(W, dtype=np.int32), indexing="ij")
-    arr = reconstruct_block(yy, xx, str(source), tiled_options(options, response))
+    arr = reconstruct_block(yy, xx, str(source), tiled_options(options, response), log_white=white)
     return arr["depth"], arr["reliability"], arr["all_in_focus"]
