@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -196,9 +197,10 @@ def quiet_dask() -> None:
 
 
 def make_client(scheduler: str | None = None, n_workers: int | None = None, *, memory_limit="auto",
-                processes: bool = True):
+                processes: bool = True, pin: bool = True):
     """A ``dask.distributed`` Client: connected to ``scheduler`` (an address) or on a LocalCluster of
-    ``n_workers`` (default 2) single-threaded workers with ``memory_limit`` each."""
+    ``n_workers`` (default 2) single-threaded worker processes with ``memory_limit`` each, pinned to
+    cores of their own (``pin``, :class:`._plugin.PinCores`) where there are as many cores as workers."""
     quiet_dask()
     try:
         from dask.distributed import Client, LocalCluster
@@ -209,9 +211,22 @@ def make_client(scheduler: str | None = None, n_workers: int | None = None, *, m
             return Client(scheduler, timeout="20s")
         except (OSError, TimeoutError) as e:
             raise HdrsffError(f"cannot connect to the Dask scheduler at {scheduler}: {e}") from None
-    cluster = LocalCluster(n_workers=int(n_workers or 2), threads_per_worker=1, processes=processes,
-                           memory_limit=memory_limit, dashboard_address=":0", silence_logs=logging.ERROR)
-    return Client(cluster)
+    import dask
+
+    # no MALLOC_TRIM_THRESHOLD_ (Dask's default for its workers): setting it turns off glibc's
+    # dynamic mmap threshold, so that every large temporary array is fresh pages from the kernel
+    # (a tile took 2-2.5x longer); nor the 1-thread BLAS/OpenMP settings, which the Nanny also
+    # writes into this process's environment (for every later subprocess)
+    with dask.config.set({"distributed.nanny.pre-spawn-environ": {
+            k: None for k in dask.config.get("distributed.nanny.pre-spawn-environ")}}):
+        cluster = LocalCluster(n_workers=int(n_workers or 2), threads_per_worker=1, processes=processes,
+                               memory_limit=memory_limit, dashboard_address=":0", silence_logs=logging.ERROR)
+    client = Client(cluster)
+    if pin and processes:
+        from ._plugin import PinCores
+
+        client.register_plugin(PinCores(int(n_workers or 2)))
+    return client
 
 
 def close_client(client) -> None:
