@@ -265,16 +265,43 @@ def test_batch_csv_with_a_bad_stack(mosaic_dir, tmp_path, capsys):
     assert (tmp_path / "out" / "tile_r0_c0" / "depth.tiff").is_file()
 
 
-def test_tiled_field_equals_untiled(tmp_path, client):
+def _peak_rss() -> int:
+    """This process's peak resident memory (VmHWM, reset at exec: a spawned worker's own)."""
+    for line in open("/proc/self/status"):
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) * 1024
+    return 0
+
+
+WORKER_LIMIT = 400 * 2**20
+
+
+def test_tiled_field_equals_untiled_under_a_worker_memory_limit(tmp_path):
+    """A 1536 x 1152 field (8 slices x 3 exposures) on 2 workers of 400 MiB: the blocks fit and give
+    the in-memory result; the in-memory path, sent to the same workers, is killed for memory."""
+    import dask
+    from dask.distributed import KilledWorker
+
     from hdrsff.mosaic.tiled import reconstruct_tiled, reconstruct_untiled
     from hdrsff.simulate import simulate, write_acquisition
 
-    acq = simulate("screw", height=384, width=512, n_slices=8, exposures=EXPOSURES, seed=2)
+    acq = simulate("screw", height=1152, width=1536, n_slices=8, exposures=EXPOSURES, seed=2, pixel_um=2.0)
     src = write_acquisition(acq, tmp_path / "field") / "manifest.csv"
     step = float(np.diff(acq.z_um).mean())
     d0, r0, a0 = reconstruct_untiled(src)
-    d1, r1, a1 = reconstruct_tiled(src, block=160, client=client)  # 3 x 4 blocks on the 2 workers
-    print(f"tiled vs untiled: max |depth| {np.abs(d1 - d0).max() / step:.2e} z-steps")
+    with dask.config.set({"distributed.worker.memory.target": False, "distributed.worker.memory.spill": False,
+                          "distributed.worker.memory.pause": False, "distributed.scheduler.allowed-failures": 0}):
+        c = make_client(n_workers=2, memory_limit=WORKER_LIMIT)
+    try:
+        d1, r1, a1 = reconstruct_tiled(src, block=384, client=c)  # 3 x 4 blocks
+        tiled_peak = max(c.run(_peak_rss).values())
+        with pytest.raises(KilledWorker):
+            c.submit(reconstruct_untiled, src, pure=False).result()
+    finally:
+        close_client(c)
+    print(f"tiled vs untiled: max |depth| {np.abs(d1 - d0).max() / step:.2e} z-steps; "
+          f"worker peak {tiled_peak / 2**20:.0f} MiB of {WORKER_LIMIT / 2**20:.0f}")
+    assert tiled_peak < WORKER_LIMIT
     assert np.abs(d1 - d0).max() <= 1e-4 * step
     assert np.abs(r1 - r0).max() <= 1e-4 and np.abs(a1 - a0).max() <= 1e-6
     # the depth is not trivially equal: it follows the truth (no refill here: judged by the median)

@@ -217,10 +217,14 @@ def make_client(scheduler: str | None = None, n_workers: int | None = None, *, m
     # dynamic mmap threshold, so that every large temporary array is fresh pages from the kernel
     # (a tile took 2-2.5x longer); nor the 1-thread BLAS/OpenMP settings, which the Nanny also
     # writes into this process's environment (for every later subprocess)
-    with dask.config.set({"distributed.nanny.pre-spawn-environ": {
-            k: None for k in dask.config.get("distributed.nanny.pre-spawn-environ")}}):
+    key = "distributed.nanny.pre-spawn-environ"
+    environ = dict(dask.config.get(key))
+    dask.config.set({key: {k: None for k in environ}})
+    try:
         cluster = LocalCluster(n_workers=int(n_workers or 2), threads_per_worker=1, processes=processes,
                                memory_limit=memory_limit, dashboard_address=":0", silence_logs=logging.ERROR)
+    finally:
+        dask.config.set({key: environ})
     client = Client(cluster)
     if pin and processes:
         from ._plugin import PinCores
