@@ -201,6 +201,42 @@ def test_killing_a_worker_gives_identical_output(stitched, mosaic_dir, tmp_path)
     np.testing.assert_array_equal(r.all_in_focus, good.all_in_focus)
 
 
+def test_ome_tiff_tiles_with_stage_positions(stitched, mosaic_dir, tmp_path):
+    """The same scan as OME-TIFF stacks (z pages, the exposures as channels, Plane PositionX/Y/Z and
+    PhysicalSizeX), one file per position: the same mosaic as from the CSV manifest."""
+    import csv
+
+    import cv2
+
+    _, good = stitched
+    rows = list(csv.DictReader(open(mosaic_dir / "manifest.csv")))
+    folder = tmp_path / "ome"
+    folder.mkdir()
+    for spec in read_mosaic_manifest(mosaic_dir / "manifest.csv"):
+        mine = [r for r in rows if float(r["x_um"]) == spec.x_um and float(r["y_um"]) == spec.y_um]
+        zs = sorted({float(r["z_um"]) for r in mine})
+        ex = sorted({float(r["exposure_s"]) for r in mine})
+        frame = {(float(r["z_um"]), float(r["exposure_s"])): r["file"] for r in mine}
+        data = np.stack([np.stack([cv2.imread(str(mosaic_dir / frame[z, e]), cv2.IMREAD_UNCHANGED) for e in ex])
+                         for z in zs])
+        n = data.shape[0] * data.shape[1]
+        tifffile.imwrite(folder / f"{spec.name}.ome.tif", data, metadata={
+            "axes": "ZCYX", "PhysicalSizeX": PIXEL_UM, "PhysicalSizeY": PIXEL_UM,
+            "Plane": {"ExposureTime": [e for _ in zs for e in ex], "ExposureTimeUnit": ["s"] * n,
+                      "PositionX": [spec.x_um] * n, "PositionY": [spec.y_um] * n, "PositionXUnit": ["µm"] * n,
+                      "PositionYUnit": ["µm"] * n, "PositionZ": [z for z in zs for _ in ex],
+                      "PositionZUnit": ["µm"] * n}})
+    r = run_mosaic(folder, tmp_path / "out")  # the pixel size from PhysicalSizeX, tiles in turn
+    assert r.summary["pixel_um"] == PIXEL_UM and r.summary["failed_tiles"] == []
+    np.testing.assert_allclose(r.height, good.height, atol=1e-3, equal_nan=True)
+    plain = tmp_path / "plain"
+    plain.mkdir()
+    for f in sorted(folder.iterdir())[:2]:
+        tifffile.imwrite(plain / f.name, tifffile.imread(f))  # no OME positions
+    with pytest.raises(InputError, match="no stage position"):
+        run_mosaic(plain, tmp_path / "out2", pixel_um=PIXEL_UM)
+
+
 def test_pair_shift_and_global_solve_are_exact_on_a_known_shift():
     import cv2
 

@@ -1,10 +1,16 @@
-"""The mosaic manifest: one CSV, ``file,z_um,exposure_s,x_um,y_um``, the rows of every stage position.
+"""The mosaic input: a CSV manifest ``file,z_um,exposure_s,x_um,y_um`` (the rows of every stage
+position), or a folder of OME-TIFF stacks, one per stage position (``Plane@PositionX/PositionY``).
 
 Rows with the same stage position ``(x_um, y_um)`` (to 1e-3 µm) are one tile, a focal stack read
 exactly as a single-stack manifest's rows are (:func:`hdrsff.io.manifest.stack_of_records`), so
 every message still names the mosaic manifest and the row.  A :class:`TileSpec` is small and
 picklable: a Dask worker rebuilds the tile's :class:`~hdrsff.io.Stack` from it
 (:func:`load_tile`), the stack itself (open files, locks) never travels.
+
+An OME-TIFF tile is read as ``hdrsff reconstruct`` reads one (:func:`hdrsff.io.read_tiff_stack`:
+z pages, the exposures as channels with their ``ExposureTime``); its stage position is the first
+plane's ``PositionX``/``PositionY`` (in their units, micrometres by default), as Micro-Manager and
+bioformats write a multi-position acquisition's positions.
 """
 from __future__ import annotations
 
@@ -14,7 +20,9 @@ from pathlib import Path
 from ..errors import InputError
 from ..io.manifest import _manifest_columns, _manifest_records, _parse_number, stack_of_records
 
-__all__ = ["TileSpec", "read_mosaic_manifest", "load_tile", "POSITION_DECIMALS"]
+__all__ = ["TileSpec", "read_mosaic", "read_mosaic_manifest", "read_ome_positions", "load_tile", "POSITION_DECIMALS"]
+
+OME_SUFFIXES = (".ome.tif", ".ome.tiff")
 
 POSITION_DECIMALS = 3
 """Stage positions equal to this many decimals of a micrometre are one tile."""
@@ -22,17 +30,21 @@ POSITION_DECIMALS = 3
 
 @dataclass(frozen=True)
 class TileSpec:
-    """One stage position of a mosaic: its name, commanded position (µm) and manifest rows."""
+    """One stage position of a mosaic: its name, commanded position (µm), and where it is: the
+    manifest and its rows (``kind="csv"``), or the OME-TIFF file (``kind="ome-tiff"``, no rows)."""
 
     name: str
     x_um: float
     y_um: float
     manifest: str
     lines: tuple[int, ...]
+    kind: str = "csv"
 
     @property
     def rows(self) -> str:
-        """The manifest rows of the tile, as a message names them."""
+        """Where the tile is, as a message names it: its manifest rows, or its file."""
+        if not self.lines:
+            return Path(self.manifest).name
         return f"rows {self.lines[0]}-{self.lines[-1]}" if len(self.lines) > 1 else f"row {self.lines[0]}"
 
 
@@ -66,8 +78,70 @@ def read_mosaic_manifest(path) -> list[TileSpec]:
     return [TileSpec(tile_name(x, y), float(x), float(y), str(path), tuple(lines)) for (x, y), lines in groups.items()]
 
 
+def read_mosaic(source) -> list[TileSpec]:
+    """The tiles of a mosaic: a folder of OME-TIFF stacks (:func:`read_ome_positions`), else a
+    CSV mosaic manifest (:func:`read_mosaic_manifest`)."""
+    p = Path(source)
+    if p.is_dir():
+        return read_ome_positions(p)
+    return read_mosaic_manifest(p)
+
+
+def _ome_stage_position(path: Path) -> tuple[float, float]:
+    """``(x_um, y_um)`` of an OME-TIFF: its first plane's PositionX/PositionY in micrometres."""
+    import xml.etree.ElementTree as ET
+
+    import tifffile
+
+    from ..io.ome import _LENGTH_UM
+
+    try:
+        with tifffile.TiffFile(path) as tf:
+            xml = tf.ome_metadata
+    except (OSError, ValueError, tifffile.TiffFileError) as e:
+        raise InputError(path, f"cannot be read as an OME-TIFF ({e})") from None
+    plane = None
+    if xml:
+        try:
+            plane = next((el for el in ET.fromstring(xml).iter() if el.tag.rsplit("}", 1)[-1] == "Plane"), None)
+        except ET.ParseError:
+            plane = None
+    out = []
+    for axis in ("X", "Y"):
+        v = None if plane is None else plane.get(f"Position{axis}")
+        unit = _LENGTH_UM.get((plane.get(f"Position{axis}Unit") if plane is not None else None) or "µm")
+        try:
+            out.append(float(v) * unit)
+        except (TypeError, ValueError):
+            raise InputError(path, f"no stage position: its OME-XML Plane has no Position{axis} in a length "
+                                   f"unit (a mosaic tile needs PositionX and PositionY)") from None
+    return out[0], out[1]
+
+
+def read_ome_positions(folder) -> list[TileSpec]:
+    """The tiles of a folder of OME-TIFF stacks (``*.ome.tif``, ``*.ome.tiff``), one per stage
+    position, in raster order (by y, then x: the scan order of a grid); a file without a stage
+    position is an :class:`~hdrsff.errors.InputError`."""
+    folder = Path(folder)
+    files = sorted(f for f in folder.iterdir() if f.name.lower().endswith(OME_SUFFIXES))
+    if len(files) < 2:
+        raise InputError(folder, f"{len(files)} OME-TIFF stack(s) (*.ome.tif): a mosaic needs one per stage "
+                                 f"position, at least 2")
+    specs = []
+    for f in files:
+        x, y = _ome_stage_position(f)
+        specs.append(TileSpec(f.name[:-len(next(s for s in OME_SUFFIXES if f.name.lower().endswith(s)))],
+                              round(x, POSITION_DECIMALS), round(y, POSITION_DECIMALS), str(f), (), "ome-tiff"))
+    return sorted(specs, key=lambda t: (t.y_um, t.x_um))
+
+
 def load_tile(spec: TileSpec):
-    """The focal stack (:class:`~hdrsff.io.Stack`) of one tile: its rows of the mosaic manifest."""
+    """The focal stack (:class:`~hdrsff.io.Stack`) of one tile: its rows of the mosaic manifest, or
+    its OME-TIFF."""
+    if spec.kind == "ome-tiff":
+        from ..io import read_tiff_stack
+
+        return read_tiff_stack(spec.manifest)
     path, header, header_line, records = _manifest_records(spec.manifest)
     cols = _manifest_columns(path, header, header_line, extra=("x_um", "y_um"))
     keep = set(spec.lines)

@@ -20,7 +20,7 @@ from ..errors import HdrsffError
 from ..io import atomic_path, write_json
 from .blend import (blend_tiles, edge_overlaps, feather, fit_z_offsets, integer_positions, overlap_differences,
                     reliability_weight, seam_steps)
-from .manifest import TileSpec, load_tile, read_mosaic_manifest
+from .manifest import TileSpec, load_tile, read_mosaic
 from .register import register_tiles
 from .tasks import TileResult, calibrate_responses, load_responses, reconstruct_tile, run_tiles, save_responses
 from .zarr_out import write_ome_zarr
@@ -104,7 +104,8 @@ def _first_stack(specs):
 def run_mosaic(manifest, out, *, pixel_um: float | None = None, client=None, options=None, resume: bool = False,
                overwrite: bool = False, response=None, response_method: str = "debevec",
                max_shift_px: int = MAX_SHIFT_PX, on_tile=None, report: bool = True) -> MosaicResult:
-    """Reconstruct the mosaic of ``manifest`` into ``out`` (see the module docstring).
+    """Reconstruct the mosaic of ``manifest`` (a CSV mosaic manifest or a folder of OME-TIFF stacks,
+    :func:`~.manifest.read_mosaic`) into ``out`` (see the module docstring).
 
     ``pixel_um``: the pixel size on the specimen (µm; default the stacks' metadata); ``client``: a
     Dask client (None: every tile here, in turn); ``options``: the
@@ -112,7 +113,7 @@ def run_mosaic(manifest, out, *, pixel_um: float | None = None, client=None, opt
     as each tile finishes.
     """
     t0 = time.perf_counter()
-    specs = read_mosaic_manifest(manifest)
+    specs = read_mosaic(manifest)
     out = prepare_out(out, resume=resume, overwrite=overwrite)
     first = _first_stack(specs)
     pixel_um = float(pixel_um or first.pixel_size_um or 0) or None
