@@ -3,7 +3,8 @@ single-threaded worker processes, on one simulated mosaic, alternated, in one ru
 
     .venv/bin/python benchmarks/bench_mosaic.py [--grid 4] [--tile 384x288] [--slices 14] [--repeats 2]
 
-Prints each run's seconds and the ratio LocalCluster / sequential (best of the repeats; the
+Prints each run's seconds and the ratio LocalCluster / sequential (best of the repeats, and the
+ratio of every alternated pair, which a loaded machine spreads; the
 cluster's start-up is timed separately and reported, not included in the ratio, since a cluster
 serves many mosaics).  Both paths run the same :func:`hdrsff.mosaic.run_mosaic` (calibration on the
 client, tiles, registration, blending, OME-Zarr).
@@ -55,7 +56,9 @@ def main() -> None:
         finally:
             close_client(client)
         s, d = min(times["sequential"]), min(times["dask"])
-        print(f"best sequential {s:.2f} s, LocalCluster({a.workers}) {d:.2f} s: ratio {d / s:.3f}")
+        pairs = sorted(b / a_ for a_, b in zip(times["sequential"], times["dask"]))
+        print(f"best sequential {s:.2f} s, LocalCluster({a.workers}) {d:.2f} s: ratio {d / s:.3f}; "
+              f"ratio of each alternated pair {', '.join(f'{r:.3f}' for r in pairs)} (median {pairs[len(pairs) // 2]:.3f})")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

@@ -9,7 +9,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import threading
 
 import numpy as np
 import pytest
@@ -64,6 +63,8 @@ def _relative(p):
 def test_registration_recovers_the_stage_errors(stitched, truth):
     _, r = stitched
     err = _relative(r.positions) - _relative(truth["true_px"])
+    print(f"registration: largest error {np.abs(err).max():.3f} px (stage errors up to "
+          f"{np.abs(np.asarray(truth['true_px']) - truth['nominal_px']).max()} px)")
     assert np.abs(err).max() < 0.5, err
     assert sum(p["used"] for p in r.summary["registration"]) >= 20
 
@@ -72,6 +73,7 @@ def test_z_offsets_recover_the_drift(stitched, truth):
     _, r = stitched
     d = np.asarray(truth["z_drift_um"])
     err = (r.offsets_um - r.offsets_um.mean()) - (d - d.mean())
+    print(f"z offsets: largest error {np.abs(err).max() / truth['z_step_um']:.3f} z-steps")
     assert np.abs(err).max() < 0.1 * truth["z_step_um"], err / truth["z_step_um"]
 
 

@@ -57,6 +57,27 @@ def atomic_path(path):
         raise
 
 
+def replace_folder(tmp, out) -> Path:
+    """Move the complete folder ``tmp`` onto ``out`` (a sibling): an existing ``out`` is first moved
+    aside, then deleted once ``tmp`` is in its place, so that a failure leaves one or the other
+    whole, never a mixture.  Returns ``out``."""
+    import shutil
+    import tempfile
+
+    tmp, out = Path(tmp), Path(out)
+    if out.exists():
+        if out.is_dir() and not any(out.iterdir()):
+            out.rmdir()
+        else:
+            trash = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
+            os.replace(out, trash / "old")
+            os.replace(tmp, out)
+            shutil.rmtree(trash, ignore_errors=True)
+            return out
+    os.replace(tmp, out)
+    return out
+
+
 @contextlib.contextmanager
 def _writing(path):
     """atomic_path, with OSErrors of the writer reported as one-line HdrsffErrors."""

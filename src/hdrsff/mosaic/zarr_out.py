@@ -8,12 +8,13 @@ Written to a temporary folder and renamed into place.
 """
 from __future__ import annotations
 
-import os
 import shutil
 import tempfile
 from pathlib import Path
 
 import numpy as np
+
+from ..io.write import replace_folder
 
 __all__ = ["pyramid", "write_ome_zarr", "multiscales", "NGFF_VERSION", "CHUNK"]
 
@@ -72,13 +73,7 @@ def write_ome_zarr(path, images: dict, pixel_um: float, *, chunk: int = CHUNK, a
                                      dtype="float32", fill_value=float("nan"), dimension_names=["y", "x"])
                 arr[:] = lev
             g.attrs["ome"] = {"version": NGFF_VERSION, "multiscales": [multiscales(name, len(levels), pixel_um)]}
-        if path.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{path.name}.old-", dir=path.parent))
-            os.replace(path, old / "old")
-            os.replace(tmp, path)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, path)
+        replace_folder(tmp, path)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import csv
 import json
-import os
 import shutil
 import tempfile
 from dataclasses import dataclass, field
@@ -553,6 +552,7 @@ def write_acquisition(acq: Acquisition, out_dir, *, overwrite: bool = False) -> 
 
     from .._version import __version__
     from ..errors import HdrsffError
+    from ..io.write import replace_folder
 
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
@@ -606,18 +606,7 @@ def write_acquisition(acq: Acquisition, out_dir, *, overwrite: bool = False) -> 
                      specimen_fraction=float(spec.mask.mean()))
         with open(tmp / "truth" / "scene.json", "w", encoding="utf-8") as fh:
             json.dump(scene, fh, indent=2, default=_json_default, ensure_ascii=False)
-        # move into place
-        if out.exists():
-            if any(out.iterdir()):
-                trash = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
-                os.replace(out, trash / "old")
-                os.replace(tmp, out)
-                shutil.rmtree(trash, ignore_errors=True)
-            else:
-                out.rmdir()
-                os.replace(tmp, out)
-        else:
-            os.replace(tmp, out)
+        replace_folder(tmp, out)  # move into place
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import csv
 import json
-import os
 import shutil
 import tempfile
 from dataclasses import dataclass, field, replace
@@ -165,6 +164,7 @@ def write_mosaic(mos: MosaicAcquisition, out_dir) -> Path:
     import tifffile
 
     from ..errors import HdrsffError
+    from ..io.write import replace_folder
     from .acquire import write_acquisition
 
     out = Path(out_dir)
@@ -191,7 +191,7 @@ def write_mosaic(mos: MosaicAcquisition, out_dir) -> Path:
                      nominal_px=mos.nominal_px.tolist(), true_px=mos.true_px.tolist(),
                      z_drift_um=mos.z_drift_um.tolist(), z_step_um=mos.z_step_um)
         (tmp / "truth" / "mosaic.json").write_text(json.dumps(truth, indent=1))
-        os.replace(tmp, out)
+        replace_folder(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
