@@ -1,6 +1,7 @@
 """One field larger than memory: reconstructed as overlapping XY blocks with ``dask.array.map_overlap``.
 
-Each block task reads its window (the block and a margin) of every frame of the stack, and
+Each block task reads its window (the block and a margin) of every frame of the stack (from a
+memory map where the stack is an uncompressed multi-page TIFF, else decoding each frame), and
 reconstructs it with the streaming reconstruction (:func:`hdrsff.stream.reconstruct_stream`, which
 keeps one slice at a time) given the response calibrated once on the whole field; ``map_overlap``
 then trims the margins.  Every step of that reconstruction whose support is bounded (the merge and
@@ -43,10 +44,33 @@ def margin_px(options, align_margin_px: int = 0) -> int:
     return int(options.window) + 2 + int(align_margin_px)
 
 
+def _pages(stack):
+    """The frames of a multi-page TIFF stack as one read-only memory map ``(pages, H, W)`` (an
+    uncompressed, contiguous TIFF, as ``tifffile.memmap`` writes), so that a block reads its window
+    of every frame without decoding whole pages; None for any other stack."""
+    if stack.kind != "tiff" or stack.channels != 1:
+        return None
+    try:
+        import tifffile
+
+        mm = tifffile.memmap(stack.source, mode="r")
+    except (ValueError, OSError, TypeError):
+        return None
+    if mm.dtype != stack.dtype or mm.size % (stack.height * stack.width):
+        return None
+    return mm.reshape(-1, stack.height, stack.width)
+
+
 def _block_slices(stack, ys: slice, xs: slice):
     """The stream input of one window of every frame of ``stack``."""
     from ..stream import _Arrived
 
+    pages = _pages(stack)
+    if pages is not None:
+        for sl in stack.slices:
+            yield _Arrived(sl.z_um, [np.array(pages[f.page, ys, xs]) for f in sl.frames],
+                           [f.exposure_s for f in sl.frames], list(sl.frames))
+        return
     for k, arrays in stack.iter_slices():
         sl = stack.slices[k]
         yield _Arrived(sl.z_um, [np.ascontiguousarray(a[ys, xs]) for a in arrays],

@@ -32,7 +32,8 @@ import numpy as np
 from .acquire import DEFAULT_EXPOSURES_S, Acquisition, simulate
 from .specimens import Specimen, make_specimen
 
-__all__ = ["MosaicAcquisition", "simulate_mosaic", "write_mosaic", "mosaic_layout", "crop_specimen"]
+__all__ = ["MosaicAcquisition", "simulate_mosaic", "write_mosaic", "mosaic_layout", "crop_specimen",
+           "render_field_blocks"]
 
 
 @dataclass
@@ -116,6 +117,53 @@ def _cut_acquisition(acq: Acquisition, spec: Specimen, pad: int) -> Acquisition:
                    pixel_gain=None if acq.pixel_gain is None else acq.pixel_gain[sl])
 
 
+class _Renderer:
+    """Renders crops of one specimen as focal stacks that agree where they overlap: the same focus
+    sweep (the whole specimen's height range), blur growth and lamp (set on the first crop) for all,
+    each crop rendered on a margin of the largest blur then cut (:func:`_cut_acquisition`)."""
+
+    def __init__(self, spec: Specimen, n_slices: int, exposures, max_blur_px: float, noise: float):
+        self.spec, self.n_slices, self.exposures, self.noise = spec, int(n_slices), exposures, float(noise)
+        self.z_lo, self.z_hi = float(spec.height_um.min()), float(spec.height_um.max())
+        self.z_step_um = (self.z_hi - self.z_lo) / (self.n_slices - 1)
+        self.kappa = float(max_blur_px) / max(self.z_hi - self.z_lo, 1e-9)
+        self.pad = pad = int(np.ceil(3 * max_blur_px)) + 2
+        self.padded = replace(spec, **{k: np.pad(getattr(spec, k), pad, mode="reflect")
+                                       for k in ("height_um", "albedo", "specular", "roughness", "mask")},
+                              material=None if spec.material is None else np.pad(spec.material, pad, mode="reflect"),
+                              textureless=None if spec.textureless is None else
+                              np.pad(spec.textureless, pad, mode="reflect"))
+        self.irradiance = None
+
+    def __call__(self, y: int, x: int, h: int, w: int, dz_um: float = 0.0, seed: int = 0) -> Acquisition:
+        """The stack of the crop ``[y:y+h, x:x+w]``, its surface lowered by ``dz_um`` (a drifted z
+        reference), camera noise seeded by ``seed``."""
+        p = self.pad
+        big = crop_specimen(self.padded, y, x, h + 2 * p, w + 2 * p, dz_um)
+        acq = simulate(self.spec.name, specimen=big, n_slices=self.n_slices, exposures=self.exposures,
+                       noise=self.noise, seed=seed, z_range_um=(self.z_lo, self.z_hi), kappa_px_per_um=self.kappa,
+                       irradiance=self.irradiance)
+        self.irradiance = acq.params["irradiance"]
+        return _cut_acquisition(acq, crop_specimen(self.spec, y, x, h, w, dz_um), p)
+
+
+def render_field_blocks(name: str = "screw", *, height: int, width: int, block: int = 1024, n_slices: int = 60,
+                        exposures=DEFAULT_EXPOSURES_S, max_blur_px: float = 8.0, noise: float = 1.0, seed: int = 0,
+                        pixel_um: float = 2.0):
+    """One field too large to render at once (e.g. 20 MP x 60 slices), as blocks: yields
+    ``(y, x, Acquisition)`` of every ``block`` x ``block`` part in raster order (the same sweep and
+    lamp for all, each block's noise its own).  The first item is ``(None, None, z_um)``: the focus
+    positions, for a writer that lays out the file before the first block."""
+    spec = make_specimen(name, height=height, width=width, seed=seed, pixel_um=pixel_um)
+    render = _Renderer(spec, n_slices, exposures, max_blur_px, noise)
+    yield None, None, np.round(np.linspace(render.z_lo, render.z_hi, n_slices), 3)
+    k = 0
+    for y in range(0, height, block):
+        for x in range(0, width, block):
+            yield y, x, render(y, x, min(block, height - y), min(block, width - x), 0.0, seed + 1 + k)
+            k += 1
+
+
 def simulate_mosaic(name: str = "screw", *, grid=(4, 4), tile_height: int = 72, tile_width: int = 96,
                     overlap: float = 0.10, stage_error_px: int = 5, z_drift_slices: float = 1.0,
                     n_slices: int = 8, exposures=DEFAULT_EXPOSURES_S, max_blur_px: float = 4.0,
@@ -131,23 +179,11 @@ def simulate_mosaic(name: str = "screw", *, grid=(4, 4), tile_height: int = 72, 
     nominal, true, (FH, FW) = mosaic_layout(grid, (tile_height, tile_width), overlap, stage_error_px, seed)
     n = len(true)
     spec = make_specimen(name, height=FH, width=FW, seed=seed, pixel_um=pixel_um, relief_um=relief_um)
-    z_lo, z_hi = float(spec.height_um.min()), float(spec.height_um.max())
-    step = (z_hi - z_lo) / (n_slices - 1)
+    render = _Renderer(spec, n_slices, exposures, max_blur_px, noise)
+    step = render.z_step_um
     drift = (np.linspace(0.0, float(z_drift_slices) * step, n) if n > 1 else np.zeros(1)).astype(np.float64)
-    kappa = float(max_blur_px) / max(z_hi - z_lo, 1e-9)
-    pad = int(np.ceil(3 * max_blur_px)) + 2
-    padded = replace(spec, **{k: np.pad(getattr(spec, k), pad, mode="reflect")
-                              for k in ("height_um", "albedo", "specular", "roughness", "mask")},
-                     material=None if spec.material is None else np.pad(spec.material, pad, mode="reflect"),
-                     textureless=None if spec.textureless is None else np.pad(spec.textureless, pad, mode="reflect"))
-    tiles, irradiance = [], None
-    for k in range(n):
-        y, x = (int(v) for v in true[k])
-        big = crop_specimen(padded, y, x, tile_height + 2 * pad, tile_width + 2 * pad, drift[k])
-        acq = simulate(name, specimen=big, n_slices=n_slices, exposures=exposures, noise=noise, seed=seed + 1 + k,
-                       z_range_um=(z_lo, z_hi), kappa_px_per_um=kappa, irradiance=irradiance)
-        irradiance = acq.params["irradiance"]
-        tiles.append(_cut_acquisition(acq, crop_specimen(spec, y, x, tile_height, tile_width, drift[k]), pad))
+    tiles = [render(int(true[k][0]), int(true[k][1]), tile_height, tile_width, drift[k], seed + 1 + k)
+             for k in range(n)]
     params = dict(specimen=name, grid=list(grid), tile_height=tile_height, tile_width=tile_width, overlap=overlap,
                   stage_error_px=stage_error_px, z_drift_slices=z_drift_slices, n_slices=n_slices,
                   exposures_s=[float(t) for t in exposures], seed=seed, pixel_um=pixel_um, field=[FH, FW],
