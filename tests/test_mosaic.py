@@ -346,3 +346,29 @@ def test_tiled_field_equals_untiled_under_a_worker_memory_limit(tmp_path):
     err = np.median(np.abs(d0 - acq.height_um)) / step
     print(f"untiled median |error| {err:.3f} z-steps")
     assert err < 0.25
+
+
+def test_tiled_reads_a_memory_mapped_tiff_as_the_frames(tmp_path):
+    """Blocks of an uncompressed OME-TIFF read their windows through a memory map: the same result
+    as the same frames read from PNG files."""
+    from hdrsff.io import load_stack
+    from hdrsff.mosaic.tiled import _pages, reconstruct_tiled, reconstruct_untiled
+    from hdrsff.simulate import simulate, write_acquisition
+
+    acq = simulate("screw", height=192, width=256, n_slices=6, exposures=EXPOSURES, seed=4)
+    png = write_acquisition(acq, tmp_path / "png") / "manifest.csv"
+    n = acq.n_slices * acq.n_exposures
+    tif = tmp_path / "field.ome.tif"
+    mm = tifffile.memmap(tif, shape=(acq.n_slices, acq.n_exposures, 192, 256), dtype=np.uint8, metadata={
+        "axes": "ZCYX", "Plane": {"ExposureTime": list(EXPOSURES) * acq.n_slices, "ExposureTimeUnit": ["s"] * n,
+                                  "PositionZ": [float(z) for z in acq.z_um for _ in EXPOSURES],
+                                  "PositionZUnit": ["µm"] * n}})
+    mm[:] = np.array(acq.frames)
+    mm.flush()
+    del mm
+    with load_stack(tif) as st:
+        assert _pages(st) is not None
+    d0, _, a0 = reconstruct_untiled(png)
+    d1, _, a1 = reconstruct_tiled(tif, block=96)
+    np.testing.assert_array_equal(d1, d0)
+    np.testing.assert_array_equal(a1, a0)
