@@ -301,6 +301,13 @@ def test_batch_csv_with_a_bad_stack(mosaic_dir, tmp_path, capsys):
     single = reconstruct(good[0])
     assert float(rows[0]["depth_mean_um"]) == pytest.approx(float(single.depth.mean()), rel=1e-6)
     assert (tmp_path / "out" / "tile_r0_c0" / "depth.tiff").is_file()
+    # --resume: the finished stacks are kept, the failed one is tried again
+    kept = (tmp_path / "out" / "tile_r0_c0" / "depth.tiff").stat().st_mtime_ns
+    with pytest.raises(SystemExit) as e:
+        cli.main(["batch", *good, str(bad), "--out", str(tmp_path / "out"), "--workers", "0", "--resume"])
+    assert e.value.code == 0 and "missing.png" in capsys.readouterr().err
+    assert (tmp_path / "out" / "tile_r0_c0" / "depth.tiff").stat().st_mtime_ns == kept
+    assert [r["ok"] for r in csv.DictReader(open(tmp_path / "out" / "summary.csv"))] == ["True", "True", "False"]
 
 
 def _peak_rss() -> int:
