@@ -255,7 +255,8 @@ def run_tiles(client, fn, items, *args, retries: int = 2, on_done=None, **kwargs
         return results
     from dask.distributed import as_completed
 
-    scattered = [client.scatter(a, broadcast=True) if isinstance(a, dict) else a for a in args]
+    # a dict argument (the responses) is sent to every worker once, as one piece of data
+    scattered = [client.scatter([a], broadcast=True)[0] if isinstance(a, dict) else a for a in args]
     futs = [client.submit(fn, it, *scattered, retries=retries, pure=False, **kwargs) for it in items]
     index = {f.key: i for i, f in enumerate(futs)}
     for fut in as_completed(futs):
