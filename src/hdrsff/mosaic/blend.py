@@ -20,8 +20,8 @@ __all__ = ["integer_positions", "feather", "reliability_weight", "overlap_differ
 
 
 def integer_positions(positions) -> tuple[np.ndarray, tuple[int, int]]:
-    """Registered positions rounded to whole pixels and shifted to start at (0, 0), and the tile
-    count they span: ``(int positions (N, 2), offset subtracted (2,))``."""
+    """Registered positions rounded to whole pixels and shifted to start at (0, 0):
+    ``(int positions (N, 2), the (y, x) subtracted)``."""
     ip = np.rint(np.asarray(positions, np.float64)).astype(int)
     lo = ip.min(0)
     return ip - lo, (int(lo[0]), int(lo[1]))
