@@ -3,7 +3,7 @@ reconstructed as overlapping blocks on a LocalCluster of 2 workers with a 2 GiB 
 against the same field reconstructed whole in this process.
 
     .venv/bin/python benchmarks/bench_tiled.py [--width 5472 --height 3648 --slices 60] [--block 1536]
-        [--limit-gib 2] [--no-untiled] [--dir DIR]
+        [--limit-gib 2] [--no-untiled] [--dir DIR [--reuse]]
 
 The field is rendered block by block (:func:`hdrsff.simulate.mosaic.render_field_blocks`) straight
 into an uncompressed OME-TIFF (``tifffile.memmap``: ZCYX, the exposure times and z positions in the
@@ -63,6 +63,7 @@ def main() -> None:
     ap.add_argument("--limit-gib", type=float, default=2.0)
     ap.add_argument("--no-untiled", action="store_true")
     ap.add_argument("--dir", default=None, help="where to write the field (default a temporary folder)")
+    ap.add_argument("--reuse", action="store_true", help="with --dir: use the field already there")
     a = ap.parse_args()
     import dask
     import distributed  # noqa: F401  (its config defaults, before dask.config.set)
@@ -75,9 +76,15 @@ def main() -> None:
     src = tmp / "field.ome.tif"
     try:
         t = time.perf_counter()
-        step = generate(src, a.width, a.height, a.slices, 2048)
+        if a.reuse and src.is_file():
+            from hdrsff.io import load_stack
+
+            with load_stack(src) as st:
+                step = float(np.diff(st.z).mean())
+        else:
+            step = generate(src, a.width, a.height, a.slices, 2048)
         print(f"field {a.width} x {a.height} ({a.width * a.height / 1e6:.1f} MP) x {a.slices} slices x 5 exposures, "
-              f"{src.stat().st_size / 2**30:.1f} GiB, generated in {time.perf_counter() - t:.0f} s", flush=True)
+              f"{src.stat().st_size / 2**30:.1f} GiB, generated (or read) in {time.perf_counter() - t:.0f} s", flush=True)
         limit = int(a.limit_gib * 2**30)
         with dask.config.set({"distributed.worker.memory.target": False, "distributed.worker.memory.spill": False,
                               "distributed.worker.memory.pause": False}):

@@ -359,7 +359,7 @@ def test_tiled_reads_a_memory_mapped_tiff_as_the_frames(tmp_path):
     """Blocks of an uncompressed OME-TIFF read their windows through a memory map: the same result
     as the same frames read from PNG files."""
     from hdrsff.io import load_stack
-    from hdrsff.mosaic.tiled import _pages, reconstruct_tiled, reconstruct_untiled
+    from hdrsff.mosaic.tiled import _page_offsets, reconstruct_tiled, reconstruct_untiled
     from hdrsff.simulate import simulate, write_acquisition
 
     acq = simulate("screw", height=192, width=256, n_slices=6, exposures=EXPOSURES, seed=4)
@@ -374,7 +374,7 @@ def test_tiled_reads_a_memory_mapped_tiff_as_the_frames(tmp_path):
     mm.flush()
     del mm
     with load_stack(tif) as st:
-        assert _pages(st) is not None
+        assert _page_offsets(st) is not None
     d0, _, a0 = reconstruct_untiled(png)
     d1, _, a1 = reconstruct_tiled(tif, block=96)
     np.testing.assert_array_equal(d1, d0)

@@ -44,32 +44,48 @@ def margin_px(options, align_margin_px: int = 0) -> int:
     return int(options.window) + 2 + int(align_margin_px)
 
 
-def _pages(stack):
-    """The frames of a multi-page TIFF stack as one read-only memory map ``(pages, H, W)`` (an
-    uncompressed, contiguous TIFF, as ``tifffile.memmap`` writes), so that a block reads its window
-    of every frame without decoding whole pages; None for any other stack."""
-    if stack.kind != "tiff" or stack.channels != 1:
+def _page_offsets(stack):
+    """The byte offset of every page of a multi-page TIFF stack stored uncompressed and contiguous
+    (as ``tifffile.memmap`` writes), so that a block reads its window of a frame through a memory
+    map of that page alone; None for any other stack."""
+    if stack.kind != "tiff" or stack.channels != 1 or np.dtype(stack.dtype).itemsize != 1:
         return None
     try:
         import tifffile
 
-        mm = tifffile.memmap(stack.source, mode="r")
-    except (ValueError, OSError, TypeError):
+        with tifffile.TiffFile(stack.source) as tf:
+            offsets = []
+            for page in tf.pages:
+                if page.compression != 1 or page.shape != (stack.height, stack.width) or page.dtype != stack.dtype:
+                    return None
+                if not page.is_contiguous:
+                    return None
+                offsets.append(int(page.dataoffsets[0]))
+    except (ValueError, OSError, TypeError, AttributeError):
         return None
-    if mm.dtype != stack.dtype or mm.size % (stack.height * stack.width):
-        return None
-    return mm.reshape(-1, stack.height, stack.width)
+    return offsets
+
+
+def _window(path, offset: int, shape, dtype, ys: slice, xs: slice) -> np.ndarray:
+    """One frame's window read through a memory map of its page, unmapped at once (mapped pages
+    count in the worker's resident memory, which Dask's memory limit watches)."""
+    mm = np.memmap(path, dtype=dtype, mode="r", offset=offset, shape=shape)
+    try:
+        return np.array(mm[ys, xs])
+    finally:
+        del mm
 
 
 def _block_slices(stack, ys: slice, xs: slice):
     """The stream input of one window of every frame of ``stack``."""
     from ..stream import _Arrived
 
-    pages = _pages(stack)
-    if pages is not None:
+    offsets = _page_offsets(stack)
+    if offsets is not None:
+        shape = (stack.height, stack.width)
         for sl in stack.slices:
-            yield _Arrived(sl.z_um, [np.array(pages[f.page, ys, xs]) for f in sl.frames],
-                           [f.exposure_s for f in sl.frames], list(sl.frames))
+            yield _Arrived(sl.z_um, [_window(stack.source, offsets[f.page], shape, stack.dtype, ys, xs)
+                                     for f in sl.frames], [f.exposure_s for f in sl.frames], list(sl.frames))
         return
     for k, arrays in stack.iter_slices():
         sl = stack.slices[k]
