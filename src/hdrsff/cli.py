@@ -794,9 +794,11 @@ def _dask_client(scheduler: Optional[str], workers: Optional[int]):
     """The Dask client of --scheduler / --workers (None: --workers 0, every task in this process)."""
     if not scheduler and workers == 0:
         return None
+    import logging
+
     from .mosaic.tasks import make_client
 
-    return make_client(scheduler, workers)
+    return make_client(scheduler, workers, log_level=logging.CRITICAL)
 
 
 def _tile_options(focus: str, window: int, response_method: str):
@@ -833,7 +835,8 @@ def mosaic(
         close_client(client)
     s = r.summary
     seam = s["seams"]["step_rms_um"]
-    out.print(f"{len(s['tiles'])} tiles -> {escape(str(out_dir / 'mosaic.ome.zarr'))} ({s['field_px'][1]} x "
+    n_ok = len(s["tiles"]) - len(s["failed_tiles"])
+    out.print(f"{n_ok} of {len(s['tiles'])} tiles -> {escape(str(out_dir / 'mosaic.ome.zarr'))} ({s['field_px'][1]} x "
               f"{s['field_px'][0]} px); seam step RMS "
               f"{'n/a' if seam is None else f'{seam:.3g} um'}; {s['timings_s']['total']:.1f} s", soft_wrap=True)
     for e in s["errors"]:

@@ -188,19 +188,21 @@ def calibrate_responses(specs, method: str = "debevec", response=None) -> tuple[
     return curves, used
 
 
-def quiet_dask() -> None:
-    """Dask's own loggers to errors only (its worker start/stop chatter is not the user's business)."""
+def quiet_dask(level: int = logging.ERROR) -> None:
+    """Dask's own loggers to ``level`` (its worker start/stop chatter is not the user's business)."""
     for name in ("distributed", "distributed.nanny", "distributed.scheduler", "distributed.worker",
                  "distributed.core", "distributed.http.proxy", "bokeh", "tornado"):
-        logging.getLogger(name).setLevel(logging.ERROR)
+        logging.getLogger(name).setLevel(level)
 
 
 def make_client(scheduler: str | None = None, n_workers: int | None = None, *, memory_limit="auto",
-                processes: bool = True, pin: bool = True):
+                processes: bool = True, pin: bool = True, log_level: int = logging.ERROR):
     """A ``dask.distributed`` Client: connected to ``scheduler`` (an address) or on a LocalCluster of
     ``n_workers`` (default 2) single-threaded worker processes with ``memory_limit`` each, pinned to
-    cores of their own (``pin``, :class:`._plugin.PinCores`) where there are as many cores as workers."""
-    quiet_dask()
+    cores of their own (``pin``, :class:`._plugin.PinCores`) where there are as many cores as workers.
+    ``log_level``: Dask's logging (the command line: critical only, since a lost worker's task, which
+    Dask reruns, and a failed tile are reported by hdrsff itself in one line)."""
+    quiet_dask(log_level)
     try:
         from dask.distributed import Client, LocalCluster
     except ImportError:
@@ -221,7 +223,7 @@ def make_client(scheduler: str | None = None, n_workers: int | None = None, *, m
     dask.config.set({key: {k: None for k in environ}})
     try:
         cluster = LocalCluster(n_workers=int(n_workers or 2), threads_per_worker=1, processes=processes,
-                               memory_limit=memory_limit, dashboard_address=":0", silence_logs=logging.ERROR)
+                               memory_limit=memory_limit, dashboard_address=":0", silence_logs=log_level)
     finally:
         dask.config.set({key: environ})
     client = Client(cluster)
