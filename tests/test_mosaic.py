@@ -203,24 +203,29 @@ def test_killing_a_worker_gives_identical_output(stitched, mosaic_dir, tmp_path)
     np.testing.assert_array_equal(r.all_in_focus, good.all_in_focus)
 
 
-def test_ome_tiff_tiles_with_stage_positions(stitched, mosaic_dir, tmp_path):
-    """The same scan as OME-TIFF stacks (z pages, the exposures as channels, Plane PositionX/Y/Z and
-    PhysicalSizeX), one file per position: the same mosaic as from the CSV manifest."""
+def _tile_arrays(mosaic_dir):
+    """Every tile of the scan as ``(spec, z positions, exposures, (Z, C, H, W) uint8 frames)``."""
     import csv
 
     import cv2
 
-    _, good = stitched
     rows = list(csv.DictReader(open(mosaic_dir / "manifest.csv")))
-    folder = tmp_path / "ome"
-    folder.mkdir()
     for spec in read_mosaic_manifest(mosaic_dir / "manifest.csv"):
         mine = [r for r in rows if float(r["x_um"]) == spec.x_um and float(r["y_um"]) == spec.y_um]
         zs = sorted({float(r["z_um"]) for r in mine})
         ex = sorted({float(r["exposure_s"]) for r in mine})
         frame = {(float(r["z_um"]), float(r["exposure_s"])): r["file"] for r in mine}
-        data = np.stack([np.stack([cv2.imread(str(mosaic_dir / frame[z, e]), cv2.IMREAD_UNCHANGED) for e in ex])
-                         for z in zs])
+        yield spec, zs, ex, np.stack([np.stack([cv2.imread(str(mosaic_dir / frame[z, e]), cv2.IMREAD_UNCHANGED)
+                                                for e in ex]) for z in zs])
+
+
+def test_ome_tiff_tiles_with_stage_positions(stitched, mosaic_dir, tmp_path):
+    """The same scan as OME-TIFF stacks (z pages, the exposures as channels, Plane PositionX/Y/Z and
+    PhysicalSizeX), one file per position: the same mosaic as from the CSV manifest."""
+    _, good = stitched
+    folder = tmp_path / "ome"
+    folder.mkdir()
+    for spec, zs, ex, data in _tile_arrays(mosaic_dir):
         n = data.shape[0] * data.shape[1]
         tifffile.imwrite(folder / f"{spec.name}.ome.tif", data, metadata={
             "axes": "ZCYX", "PhysicalSizeX": PIXEL_UM, "PhysicalSizeY": PIXEL_UM,
@@ -237,6 +242,41 @@ def test_ome_tiff_tiles_with_stage_positions(stitched, mosaic_dir, tmp_path):
         tifffile.imwrite(plain / f.name, tifffile.imread(f))  # no OME positions
     with pytest.raises(InputError, match="no stage position"):
         run_mosaic(plain, tmp_path / "out2", pixel_um=PIXEL_UM)
+
+
+def test_ome_zarr_tiles_with_stage_positions(stitched, mosaic_dir, tmp_path):
+    """The same scan as OME-Zarr images in the bioformats2raw layout (OME-NGFF 0.5; exposure times and
+    stage positions in OME/METADATA.ome.xml), one per position: the same mosaic."""
+    import zarr
+
+    _, good = stitched
+    folder = tmp_path / "zarr"
+    folder.mkdir()
+    for spec, zs, ex, data in _tile_arrays(mosaic_dir):
+        root = folder / f"{spec.name}.ome.zarr"
+        g = zarr.open_group(str(root), mode="w", zarr_format=3)
+        g.attrs["bioformats2raw.layout"] = 3
+        img = g.create_group("0")
+        tczyx = data.transpose(1, 0, 2, 3)[None]
+        img.create_array("0", shape=tczyx.shape, dtype=tczyx.dtype, chunks=(1, 1, 1) + tczyx.shape[3:])[...] = tczyx
+        img.attrs["ome"] = {"version": "0.5", "multiscales": [{"axes": [
+            {"name": "t", "type": "time"}, {"name": "c", "type": "channel"}, {"name": "z", "type": "space"},
+            {"name": "y", "type": "space", "unit": "micrometer"}, {"name": "x", "type": "space", "unit": "micrometer"}],
+            "datasets": [{"path": "0", "coordinateTransformations": [
+                {"type": "scale", "scale": [1, 1, 1, PIXEL_UM, PIXEL_UM]}]}]}]}
+        planes = "".join(f'<Plane TheZ="{i}" TheC="{c}" TheT="0" ExposureTime="{e}" ExposureTimeUnit="s" '
+                         f'PositionX="{spec.x_um}" PositionY="{spec.y_um}" PositionXUnit="µm" PositionYUnit="µm" '
+                         f'PositionZ="{z}" PositionZUnit="µm"/>'
+                         for i, z in enumerate(zs) for c, e in enumerate(ex))
+        (root / "OME").mkdir()
+        (root / "OME" / "METADATA.ome.xml").write_text(
+            '<?xml version="1.0" encoding="UTF-8"?><OME xmlns="http://www.openmicroscopy.org/Schemas/OME/2016-06">'
+            f'<Image ID="Image:0"><Pixels ID="Pixels:0" DimensionOrder="XYZCT" Type="uint8" SizeX="{data.shape[3]}" '
+            f'SizeY="{data.shape[2]}" SizeZ="{len(zs)}" SizeC="{len(ex)}" SizeT="1">{planes}</Pixels></Image></OME>',
+            encoding="utf-8")
+    r = run_mosaic(folder, tmp_path / "out", pixel_um=PIXEL_UM)
+    assert r.summary["failed_tiles"] == []
+    np.testing.assert_allclose(r.height, good.height, atol=1e-3, equal_nan=True)
 
 
 def test_pair_shift_and_global_solve_are_exact_on_a_known_shift():

@@ -1,5 +1,6 @@
 """The mosaic input: a CSV manifest ``file,z_um,exposure_s,x_um,y_um`` (the rows of every stage
-position), or a folder of OME-TIFF stacks, one per stage position (``Plane@PositionX/PositionY``).
+position), or a folder of OME-TIFF stacks or OME-Zarr images, one per stage position
+(``Plane@PositionX/PositionY``).
 
 Rows with the same stage position ``(x_um, y_um)`` (to 1e-3 µm) are one tile, a focal stack read
 exactly as a single-stack manifest's rows are (:func:`hdrsff.io.manifest.stack_of_records`), so
@@ -7,8 +8,9 @@ every message still names the mosaic manifest and the row.  A :class:`TileSpec` 
 picklable: a Dask worker rebuilds the tile's :class:`~hdrsff.io.Stack` from it
 (:func:`load_tile`), the stack itself (open files, locks) never travels.
 
-An OME-TIFF tile is read as ``hdrsff reconstruct`` reads one (:func:`hdrsff.io.read_tiff_stack`:
-z pages, the exposures as channels with their ``ExposureTime``); its stage position is the first
+An OME-TIFF or OME-Zarr tile is read as ``hdrsff reconstruct`` reads one
+(:func:`hdrsff.io.read_tiff_stack`, :func:`hdrsff.io.read_zarr_stack`: z the focal axis, the
+exposures as channels with their ``ExposureTime``); its stage position is the first
 plane's ``PositionX``/``PositionY`` (in their units, micrometres by default), as Micro-Manager and
 bioformats write a multi-position acquisition's positions.
 """
@@ -22,7 +24,7 @@ from ..io.manifest import _manifest_columns, _manifest_records, _parse_number, s
 
 __all__ = ["TileSpec", "read_mosaic", "read_mosaic_manifest", "read_ome_positions", "load_tile", "POSITION_DECIMALS"]
 
-OME_SUFFIXES = (".ome.tif", ".ome.tiff")
+OME_SUFFIXES = (".ome.tif", ".ome.tiff", ".ome.zarr")
 
 POSITION_DECIMALS = 3
 """Stage positions equal to this many decimals of a micrometre are one tile."""
@@ -87,19 +89,12 @@ def read_mosaic(source) -> list[TileSpec]:
     return read_mosaic_manifest(p)
 
 
-def _ome_stage_position(path: Path) -> tuple[float, float]:
-    """``(x_um, y_um)`` of an OME-TIFF: its first plane's PositionX/PositionY in micrometres."""
+def _plane_position(xml: str | None, path: Path) -> tuple[float, float]:
+    """``(x_um, y_um)`` from OME-XML: the first plane's PositionX/PositionY in micrometres."""
     import xml.etree.ElementTree as ET
-
-    import tifffile
 
     from ..io.ome import _LENGTH_UM
 
-    try:
-        with tifffile.TiffFile(path) as tf:
-            xml = tf.ome_metadata
-    except (OSError, ValueError, tifffile.TiffFileError) as e:
-        raise InputError(path, f"cannot be read as an OME-TIFF ({e})") from None
     plane = None
     if xml:
         try:
@@ -109,7 +104,7 @@ def _ome_stage_position(path: Path) -> tuple[float, float]:
     out = []
     for axis in ("X", "Y"):
         v = None if plane is None else plane.get(f"Position{axis}")
-        unit = _LENGTH_UM.get((plane.get(f"Position{axis}Unit") if plane is not None else None) or "µm")
+        unit = _LENGTH_UM.get(((plane.get(f"Position{axis}Unit") if plane is not None else None) or "µm").lower())
         try:
             out.append(float(v) * unit)
         except (TypeError, ValueError):
@@ -118,20 +113,43 @@ def _ome_stage_position(path: Path) -> tuple[float, float]:
     return out[0], out[1]
 
 
+def _ome_stage_position(path: Path) -> tuple[float, float]:
+    """``(x_um, y_um)`` of an OME-TIFF or an OME-Zarr (its ``OME/METADATA.ome.xml``)."""
+    if path.is_dir():
+        from ..io.common import _ImageError
+        from ..io.planes import _zarr_layout
+
+        try:
+            xml = _zarr_layout(path).ome_xml
+        except _ImageError as e:
+            raise InputError(path, str(e)) from None
+        return _plane_position(xml, path)
+    import tifffile
+
+    try:
+        with tifffile.TiffFile(path) as tf:
+            xml = tf.ome_metadata
+    except (OSError, ValueError, tifffile.TiffFileError) as e:
+        raise InputError(path, f"cannot be read as an OME-TIFF ({e})") from None
+    return _plane_position(xml, path)
+
+
 def read_ome_positions(folder) -> list[TileSpec]:
-    """The tiles of a folder of OME-TIFF stacks (``*.ome.tif``, ``*.ome.tiff``), one per stage
+    """The tiles of a folder of OME-TIFF stacks (``*.ome.tif``, ``*.ome.tiff``) or OME-Zarr images
+    (``*.ome.zarr``, the bioformats2raw layout with ``OME/METADATA.ome.xml``), one per stage
     position, in raster order (by y, then x: the scan order of a grid); a file without a stage
     position is an :class:`~hdrsff.errors.InputError`."""
     folder = Path(folder)
     files = sorted(f for f in folder.iterdir() if f.name.lower().endswith(OME_SUFFIXES))
     if len(files) < 2:
-        raise InputError(folder, f"{len(files)} OME-TIFF stack(s) (*.ome.tif): a mosaic needs one per stage "
-                                 f"position, at least 2")
+        raise InputError(folder, f"{len(files)} OME-TIFF or OME-Zarr stack(s) (*.ome.tif, *.ome.zarr): a mosaic "
+                                 f"needs one per stage position, at least 2")
     specs = []
     for f in files:
         x, y = _ome_stage_position(f)
-        specs.append(TileSpec(f.name[:-len(next(s for s in OME_SUFFIXES if f.name.lower().endswith(s)))],
-                              round(x, POSITION_DECIMALS), round(y, POSITION_DECIMALS), str(f), (), "ome-tiff"))
+        suffix = next(s for s in OME_SUFFIXES if f.name.lower().endswith(s))
+        specs.append(TileSpec(f.name[:-len(suffix)], round(x, POSITION_DECIMALS), round(y, POSITION_DECIMALS),
+                              str(f), (), "ome-zarr" if suffix == ".ome.zarr" else "ome-tiff"))
     return sorted(specs, key=lambda t: (t.y_um, t.x_um))
 
 
@@ -142,6 +160,10 @@ def load_tile(spec: TileSpec):
         from ..io import read_tiff_stack
 
         return read_tiff_stack(spec.manifest)
+    if spec.kind == "ome-zarr":
+        from ..io import read_zarr_stack
+
+        return read_zarr_stack(spec.manifest)
     path, header, header_line, records = _manifest_records(spec.manifest)
     cols = _manifest_columns(path, header, header_line, extra=("x_um", "y_um"))
     keep = set(spec.lines)
