@@ -4,7 +4,10 @@ single-threaded worker processes, on one simulated mosaic, alternated, in one ru
     .venv/bin/python benchmarks/bench_mosaic.py [--grid 4] [--tile 384x288] [--slices 14] [--repeats 2]
 
 Prints each run's seconds and the ratio LocalCluster / sequential (best of the repeats, and the
-ratio of every alternated pair, which a loaded machine spreads; the
+ratio of every alternated pair, which a loaded machine spreads) and the best ratio the cluster can
+reach: the same sequential run on one core (this process pinned to it) over the number of cores, i.e.
+the cluster's time if its workers were one-core pipelines spread perfectly, against the sequential
+time -- the better a single tile uses both cores on its own, the closer that bound is to 1; the
 cluster's start-up is timed separately and reported, not included in the ratio, since a cluster
 serves many mosaics).  Both paths run the same :func:`hdrsff.mosaic.run_mosaic` (calibration on the
 client, tiles, registration, blending, OME-Zarr).
@@ -44,6 +47,7 @@ def main() -> None:
         client = make_client(n_workers=a.workers)
         print(f"LocalCluster({a.workers}) start {time.perf_counter() - t:.2f} s")
         times = {"sequential": [], "dask": []}
+
         try:
             for r in range(a.repeats):
                 for kind in ("sequential", "dask"):
@@ -59,6 +63,16 @@ def main() -> None:
         pairs = sorted(b / a_ for a_, b in zip(times["sequential"], times["dask"]))
         print(f"best sequential {s:.2f} s, LocalCluster({a.workers}) {d:.2f} s: ratio {d / s:.3f}; "
               f"ratio of each alternated pair {', '.join(f'{r:.3f}' for r in pairs)} (median {pairs[len(pairs) // 2]:.3f})")
+        cores = sorted(os.sched_getaffinity(0))
+        os.sched_setaffinity(0, {cores[0]})
+        try:
+            t = time.perf_counter()
+            run_mosaic(scan / "manifest.csv", tmp / "out-one-core", pixel_um=2.0)
+            one = time.perf_counter() - t
+        finally:
+            os.sched_setaffinity(0, set(cores))
+        print(f"sequential on one core {one:.2f} s: {len(cores)} one-core workers spread perfectly would take "
+              f"{one / len(cores):.2f} s, ratio {one / len(cores) / s:.3f} at best")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

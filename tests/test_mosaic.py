@@ -314,7 +314,7 @@ def test_cli_mosaic_one_line_errors(mosaic_dir, tmp_path, capsys):
     (tmp_path / "full" / "keep.txt").write_text("mine")
     with pytest.raises(SystemExit) as e:
         cli.main(["mosaic", str(mosaic_dir / "manifest.csv"), "--out", str(tmp_path / "full"), "--workers", "0",
-                  "--pixel-um", "4"])
+                  "--pixel-size", "4"])
     cap = capsys.readouterr()
     assert e.value.code != 0 and "not empty" in cap.err and len(cap.err.strip().splitlines()) == 1
     assert (tmp_path / "full" / "keep.txt").read_text() == "mine"

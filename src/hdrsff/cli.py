@@ -824,7 +824,7 @@ def _tile_options(focus: str, window: int, response_method: str):
 def mosaic(
     manifest: Path = typer.Argument(..., help="Mosaic manifest (file,z_um,exposure_s,x_um,y_um: one tile per stage position), or a folder of OME-TIFF / OME-Zarr stacks with Plane PositionX/PositionY."),
     out_dir: Path = typer.Option(..., "--out", "-o", help="Output folder: mosaic.ome.zarr, summary.json, report.html, tiles/."),
-    pixel_um: Optional[float] = typer.Option(None, "--pixel-um", help="Pixel size on the specimen (um); default: the stacks' metadata."),
+    pixel_um: Optional[float] = typer.Option(None, "--pixel-size", "--pixel-um", help="Pixel size on the specimen in micrometres (as reconstruct --pixel-size); default: the stacks' metadata."),
     scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Address of a running Dask scheduler (tcp://host:8786)."),
     workers: Optional[int] = typer.Option(None, "--workers", help="Start a LocalCluster of N worker processes (default 2; 0: no Dask, tiles in turn)."),
     focus: str = typer.Option("SML", "--focus", help="Focus-measure operator."),

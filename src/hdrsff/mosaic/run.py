@@ -118,7 +118,7 @@ def run_mosaic(manifest, out, *, pixel_um: float | None = None, client=None, opt
     first = _first_stack(specs)
     pixel_um = float(pixel_um or first.pixel_size_um or 0) or None
     if pixel_um is None:
-        raise HdrsffError(f"{manifest}: the stacks give no pixel size: give it with --pixel-um UM")
+        raise HdrsffError(f"{manifest}: the stacks give no pixel size: give it with --pixel-size UM")
     z_step = float(np.median(np.diff(first.z)))
     shape = (first.height, first.width)
     results: list[TileResult | None] = [None] * len(specs)
