@@ -19,6 +19,7 @@ pytest.importorskip("dask.distributed")
 from hdrsff import cli, reconstruct  # noqa: E402
 from hdrsff.errors import InputError  # noqa: E402
 from hdrsff.mosaic import read_mosaic_manifest, run_mosaic  # noqa: E402
+from hdrsff.mosaic.manifest import read_mosaic  # noqa: E402
 from hdrsff.mosaic.blend import fit_z_offsets  # noqa: E402
 from hdrsff.mosaic.register import pair_shift, solve_positions, PairShift  # noqa: E402
 from hdrsff.mosaic.tasks import close_client, make_client  # noqa: E402
@@ -242,6 +243,34 @@ def test_ome_tiff_tiles_with_stage_positions(stitched, mosaic_dir, tmp_path):
         tifffile.imwrite(plain / f.name, tifffile.imread(f))  # no OME positions
     with pytest.raises(InputError, match="no stage position"):
         run_mosaic(plain, tmp_path / "out2", pixel_um=PIXEL_UM)
+
+
+def test_one_multi_position_ome_tiff(stitched, mosaic_dir, tmp_path):
+    """The same scan as one OME-TIFF holding an image series (OME Image) per stage position: the same
+    mosaic as from the CSV manifest; a file of one series is a one-line error."""
+    _, good = stitched
+    path = tmp_path / "scan.ome.tif"
+    tiles = list(_tile_arrays(mosaic_dir))
+    with tifffile.TiffWriter(path, ome=True) as tw:
+        for spec, zs, ex, data in tiles:
+            n = data.shape[0] * data.shape[1]
+            tw.write(data, metadata={
+                "axes": "ZCYX", "PhysicalSizeX": PIXEL_UM, "PhysicalSizeY": PIXEL_UM,
+                "Plane": {"ExposureTime": [e for _ in zs for e in ex], "ExposureTimeUnit": ["s"] * n,
+                          "PositionX": [spec.x_um] * n, "PositionY": [spec.y_um] * n, "PositionXUnit": ["µm"] * n,
+                          "PositionYUnit": ["µm"] * n, "PositionZ": [z for z in zs for _ in ex],
+                          "PositionZUnit": ["µm"] * n}})
+    specs = read_mosaic(path)
+    assert len(specs) == len(tiles) and len({s.series for s in specs}) == len(specs)
+    r = run_mosaic(path, tmp_path / "out")
+    assert r.summary["pixel_um"] == PIXEL_UM and r.summary["failed_tiles"] == []
+    np.testing.assert_allclose(r.height, good.height, atol=1e-3, equal_nan=True)
+    one = tmp_path / "one.ome.tif"
+    spec, zs, ex, data = tiles[0]
+    tifffile.imwrite(one, data, metadata={"axes": "ZCYX", "Plane": {"PositionX": [0.0] * (data.shape[0] * data.shape[1]),
+                                                                   "PositionY": [0.0] * (data.shape[0] * data.shape[1])}})
+    with pytest.raises(InputError, match="1 image series"):
+        read_mosaic(one)
 
 
 def test_ome_zarr_tiles_with_stage_positions(stitched, mosaic_dir, tmp_path):

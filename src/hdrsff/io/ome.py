@@ -36,12 +36,14 @@ def _square_pixel(x_um, y_um, scale: float = 1.0) -> float | None:
     return float(0.5 * (x_um + y_um) * scale)
 
 
-def _ome_metadata(xml_text, n_z, n_c, z_axis, meta):
+def _ome_metadata(xml_text, n_z, n_c, z_axis, meta, image: int = 0):
     try:
         root = ET.fromstring(xml_text)
     except ET.ParseError:
         return
-    pixels = next((el for el in root.iter() if el.tag.rsplit("}", 1)[-1] == "Pixels"), None)
+    # the image-th Image's Pixels (a multi-position file holds one Image per stage position)
+    pixels = next((el for i, el in enumerate(el for el in root.iter() if el.tag.rsplit("}", 1)[-1] == "Pixels")
+                   if i == image), None)
     if pixels is None:
         return
     def length(axis):  # PhysicalSize<axis> in micrometres, or None

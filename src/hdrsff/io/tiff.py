@@ -1,7 +1,7 @@
 """The multi-page TIFF reader (:func:`read_tiff_stack`): a plain multi-page TIFF, an ImageJ
 hyperstack or an OME-TIFF, pages along z and exposures as channels.
 
-:func:`_tiff_layout` maps the first image series onto (z, channel) pages and gathers the z step,
+:func:`_tiff_layout` maps one image series (the first by default) onto (z, channel) pages and gathers the z step,
 the pixel size and the exposure times from the OME-XML or ImageJ metadata.  The pages are decoded
 later, through :class:`hdrsff.io.planes._TiffSource`.  tifffile is imported only when reading.
 """
@@ -19,10 +19,12 @@ from .ome import _LENGTH_UM, _ome_metadata, _square_pixel
 from .stack import Frame, Stack, _check_start, _check_step, _group_slices
 
 
-def read_tiff_stack(path, z_step=None, z_start: float = 0.0, *, min_slices: int = MIN_SLICES) -> Stack:
+def read_tiff_stack(path, z_step=None, z_start: float = 0.0, *, min_slices: int = MIN_SLICES,
+                    series: int = 0) -> Stack:
     """Read a multi-page TIFF (plain, ImageJ hyperstack or OME-TIFF) as a focal stack.
 
-    The first image series is used.  Its axes other than Y, X and samples (S, the RGB channels of
+    The image series ``series`` is used (the first by default; a multi-position OME-TIFF holds one
+    series, an OME ``Image``, per stage position).  Its axes other than Y, X and samples (S, the RGB channels of
     a page) must be one z axis (whatever its letter: Z, or Q / I / T for a plain page sequence)
     and optionally a channel axis C, which holds the **exposures** of a bracket; C therefore needs
     exposure times, from OME ``Plane@ExposureTime``.
@@ -47,7 +49,7 @@ def read_tiff_stack(path, z_step=None, z_start: float = 0.0, *, min_slices: int 
         raise InputError(path, f"is not a readable TIFF ({_short(err)})") from None
     with tif:
         try:
-            layout = _tiff_layout(path, tif)
+            layout = _tiff_layout(path, tif, series)
         except _ImageError as err:
             raise InputError(path, str(err)) from None
 
@@ -99,11 +101,13 @@ def _per_unit(tag) -> float | None:
         return None
 
 
-def _tiff_layout(path, tif):
-    """Interpret a TiffFile's first series as (z, c) pages; raise _ImageError if unsupported."""
+def _tiff_layout(path, tif, index: int = 0):
+    """Interpret a TiffFile's series ``index`` as (z, c) pages; raise _ImageError if unsupported."""
     if not tif.series:
         raise _ImageError("has no images")
-    series = tif.series[0]
+    if not 0 <= int(index) < len(tif.series):
+        raise _ImageError(f"has {len(tif.series)} image series; there is no series {index}")
+    series = tif.series[int(index)]
     key = series.keyframe
     page_shape = tuple(key.shape)
     page_axes = key.axes
@@ -120,7 +124,7 @@ def _tiff_layout(path, tif):
         raise _ImageError(f"has {n_planes} images stored in {len(pages)} pages; only one image per page is supported")
     if any(getattr(p, "parent", tif) is not tif for p in pages):
         raise _ImageError("is a multi-file OME-TIFF (pages in other files); only single-file stacks are supported")
-    if not tif.is_ome and not tif.is_imagej and len(tif.series) > 1:
+    if not tif.is_ome and not tif.is_imagej and len(tif.series) > 1 and index == 0:
         # a plain multi-page TIFF whose pages differ: report the first page that differs
         for other in tif.series[1:]:
             k = other.keyframe
@@ -147,7 +151,7 @@ def _tiff_layout(path, tif):
     meta = {"z_axis": z_axis, "c_axis": c_axis, "position_z": None, "step": None, "step_from": None, "exposure": None,
             "pixel": None, "pixel_from": None}
     if tif.is_ome and tif.ome_metadata:
-        _ome_metadata(tif.ome_metadata, n_z, n_c, z_axis, meta)
+        _ome_metadata(tif.ome_metadata, n_z, n_c, z_axis, meta, image=int(index) if len(tif.series) > 1 else 0)
     if tif.is_imagej:
         ij = tif.imagej_metadata or {}
         spacing, unit = ij.get("spacing"), str(ij.get("unit", "")).strip().lower()

@@ -22,7 +22,8 @@ from pathlib import Path
 from ..errors import InputError
 from ..io.manifest import _manifest_columns, _manifest_records, _parse_number, stack_of_records
 
-__all__ = ["TileSpec", "read_mosaic", "read_mosaic_manifest", "read_ome_positions", "load_tile", "POSITION_DECIMALS"]
+__all__ = ["TileSpec", "read_mosaic", "read_mosaic_manifest", "read_ome_positions", "read_ome_series", "load_tile",
+           "POSITION_DECIMALS"]
 
 OME_SUFFIXES = (".ome.tif", ".ome.tiff", ".ome.zarr")
 
@@ -41,12 +42,13 @@ class TileSpec:
     manifest: str
     lines: tuple[int, ...]
     kind: str = "csv"
+    series: int = 0  # the image series of a multi-position OME-TIFF
 
     @property
     def rows(self) -> str:
-        """Where the tile is, as a message names it: its manifest rows, or its file."""
+        """Where the tile is, as a message names it: its manifest rows, or its file (and series)."""
         if not self.lines:
-            return Path(self.manifest).name
+            return Path(self.manifest).name + (f" series {self.series}" if self.series else "")
         return f"rows {self.lines[0]}-{self.lines[-1]}" if len(self.lines) > 1 else f"row {self.lines[0]}"
 
 
@@ -81,16 +83,20 @@ def read_mosaic_manifest(path) -> list[TileSpec]:
 
 
 def read_mosaic(source) -> list[TileSpec]:
-    """The tiles of a mosaic: a folder of OME-TIFF stacks (:func:`read_ome_positions`), else a
-    CSV mosaic manifest (:func:`read_mosaic_manifest`)."""
+    """The tiles of a mosaic: a folder of OME-TIFF stacks (:func:`read_ome_positions`), a
+    multi-position OME-TIFF (:func:`read_ome_series`), else a CSV mosaic manifest
+    (:func:`read_mosaic_manifest`)."""
     p = Path(source)
     if p.is_dir():
         return read_ome_positions(p)
+    if p.name.lower().endswith((".ome.tif", ".ome.tiff")):
+        return read_ome_series(p)
     return read_mosaic_manifest(p)
 
 
-def _plane_position(xml: str | None, path: Path) -> tuple[float, float]:
-    """``(x_um, y_um)`` from OME-XML: the first plane's PositionX/PositionY in micrometres."""
+def _plane_position(xml: str | None, path: Path, image: int = 0) -> tuple[float, float]:
+    """``(x_um, y_um)`` from OME-XML: the first plane of the ``image``-th image's Pixels, its
+    PositionX/PositionY in micrometres."""
     import xml.etree.ElementTree as ET
 
     from ..io.ome import _LENGTH_UM
@@ -98,7 +104,9 @@ def _plane_position(xml: str | None, path: Path) -> tuple[float, float]:
     plane = None
     if xml:
         try:
-            plane = next((el for el in ET.fromstring(xml).iter() if el.tag.rsplit("}", 1)[-1] == "Plane"), None)
+            pixels = [el for el in ET.fromstring(xml).iter() if el.tag.rsplit("}", 1)[-1] == "Pixels"]
+            px = pixels[image] if image < len(pixels) else None
+            plane = None if px is None else next((el for el in px if el.tag.rsplit("}", 1)[-1] == "Plane"), None)
         except ET.ParseError:
             plane = None
     out = []
@@ -153,13 +161,39 @@ def read_ome_positions(folder) -> list[TileSpec]:
     return sorted(specs, key=lambda t: (t.y_um, t.x_um))
 
 
+def read_ome_series(path) -> list[TileSpec]:
+    """The tiles of one multi-position OME-TIFF: one image series (OME ``Image``) per stage position,
+    its position from the series' first plane, in raster order; fewer than 2 series, or a series
+    without a stage position, is an :class:`~hdrsff.errors.InputError`."""
+    import tifffile
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "no such file" if not path.exists() else "is not a file")
+    try:
+        with tifffile.TiffFile(path) as tf:
+            n, xml = len(tf.series), tf.ome_metadata
+    except (OSError, ValueError, tifffile.TiffFileError) as e:
+        raise InputError(path, f"cannot be read as an OME-TIFF ({e})") from None
+    if n < 2:
+        raise InputError(path, f"{n} image series: a multi-position OME-TIFF holds one per stage position, and a "
+                               f"mosaic needs at least 2 (one stack: use hdrsff reconstruct)")
+    stem = path.name[:-len(next(s for s in (".ome.tiff", ".ome.tif") if path.name.lower().endswith(s)))]
+    specs = []
+    for k in range(n):
+        x, y = _plane_position(xml, path, image=k)
+        specs.append(TileSpec(f"{stem}_s{k}", round(x, POSITION_DECIMALS), round(y, POSITION_DECIMALS), str(path), (),
+                              "ome-tiff", k))
+    return sorted(specs, key=lambda t: (t.y_um, t.x_um))
+
+
 def load_tile(spec: TileSpec):
     """The focal stack (:class:`~hdrsff.io.Stack`) of one tile: its rows of the mosaic manifest, or
     its OME-TIFF."""
     if spec.kind == "ome-tiff":
         from ..io import read_tiff_stack
 
-        return read_tiff_stack(spec.manifest)
+        return read_tiff_stack(spec.manifest, series=spec.series)
     if spec.kind == "ome-zarr":
         from ..io import read_zarr_stack
 
