@@ -498,21 +498,24 @@ class EstimateDepth(_WholeStack):
             kw.update(images=work.gate_images, degree=operator_degree(op.name), images_to_ref=work.gate_to_ref)
             # the halo re-pick: HDR focus images, operators that respond to a smooth ramp
             kw["repick_drift"] = repick_drift_for(op.name, hdr=hdr is not None)
+            # pixels that some slice never covers are refilled below: the estimator's own fill would be discarded
+            uncovered = al is not None and not al.coverage.all()
+            kw["fill"] = not uncovered
             if o.method == "pixel":
                 result = estimate_depth(volume, z, **kw)
             else:
                 from .focus.quadtree import quadtree_depth
 
                 result = quadtree_depth(volume, z, **kw)
-            if al is not None and not al.coverage.all():
+            if uncovered:
                 _refill_uncovered(result, al.coverage, z, guide, o.median)
         work.result = result
         return []
 
 
 def _refill_uncovered(result, coverage, z, guide, median: int) -> None:
-    """Pixels that some slice never covers have no complete focus curve: marked unreliable and
-    refilled, with the same fill as :func:`hdrsff.focus.depth.estimate_depth`'s."""
+    """Pixels that some slice never covers have no complete focus curve: marked unreliable, and the
+    depth filled (the estimator ran without its fill) as :func:`hdrsff.focus.depth.estimate_depth` fills."""
     from .focus.depth import fill_depth
     from .focus.zaxis import index_to_z
 

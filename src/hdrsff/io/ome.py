@@ -42,10 +42,10 @@ def _ome_metadata(xml_text, n_z, n_c, z_axis, meta, image: int = 0):
     except ET.ParseError:
         return
     # the image-th Image's Pixels (a multi-position file holds one Image per stage position)
-    pixels = next((el for i, el in enumerate(el for el in root.iter() if el.tag.rsplit("}", 1)[-1] == "Pixels")
-                   if i == image), None)
-    if pixels is None:
+    every = [el for el in root.iter() if el.tag.rsplit("}", 1)[-1] == "Pixels"]
+    if image >= len(every):
         return
+    pixels = every[image]
     def length(axis):  # PhysicalSize<axis> in micrometres, or None
         v = pixels.get(f"PhysicalSize{axis}")
         u = _LENGTH_UM.get(pixels.get(f"PhysicalSize{axis}Unit", "µm").strip().lower())

@@ -151,7 +151,7 @@ def _tiff_layout(path, tif, index: int = 0):
     meta = {"z_axis": z_axis, "c_axis": c_axis, "position_z": None, "step": None, "step_from": None, "exposure": None,
             "pixel": None, "pixel_from": None}
     if tif.is_ome and tif.ome_metadata:
-        _ome_metadata(tif.ome_metadata, n_z, n_c, z_axis, meta, image=int(index) if len(tif.series) > 1 else 0)
+        _ome_metadata(tif.ome_metadata, n_z, n_c, z_axis, meta, image=int(index))
     if tif.is_imagej:
         ij = tif.imagej_metadata or {}
         spacing, unit = ij.get("spacing"), str(ij.get("unit", "")).strip().lower()

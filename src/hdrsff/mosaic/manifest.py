@@ -94,21 +94,24 @@ def read_mosaic(source) -> list[TileSpec]:
     return read_mosaic_manifest(p)
 
 
-def _plane_position(xml: str | None, path: Path, image: int = 0) -> tuple[float, float]:
-    """``(x_um, y_um)`` from OME-XML: the first plane of the ``image``-th image's Pixels, its
-    PositionX/PositionY in micrometres."""
+def _first_planes(xml: str | None) -> list:
+    """The first ``Plane`` element (or None) of every image's ``Pixels`` in OME-XML, in order."""
     import xml.etree.ElementTree as ET
 
+    if not xml:
+        return []
+    try:
+        root = ET.fromstring(xml)
+    except ET.ParseError:
+        return []
+    tag = lambda el: el.tag.rsplit("}", 1)[-1]  # noqa: E731
+    return [next((el for el in px if tag(el) == "Plane"), None) for px in root.iter() if tag(px) == "Pixels"]
+
+
+def _plane_position(plane, path: Path) -> tuple[float, float]:
+    """``(x_um, y_um)``: an OME ``Plane`` element's PositionX/PositionY in micrometres."""
     from ..io.ome import _LENGTH_UM
 
-    plane = None
-    if xml:
-        try:
-            pixels = [el for el in ET.fromstring(xml).iter() if el.tag.rsplit("}", 1)[-1] == "Pixels"]
-            px = pixels[image] if image < len(pixels) else None
-            plane = None if px is None else next((el for el in px if el.tag.rsplit("}", 1)[-1] == "Plane"), None)
-        except ET.ParseError:
-            plane = None
     out = []
     for axis in ("X", "Y"):
         v = None if plane is None else plane.get(f"Position{axis}")
@@ -121,6 +124,12 @@ def _plane_position(xml: str | None, path: Path, image: int = 0) -> tuple[float,
     return out[0], out[1]
 
 
+def _first_position(xml: str | None, path: Path) -> tuple[float, float]:
+    """``(x_um, y_um)`` of the first image's first plane."""
+    planes = _first_planes(xml)
+    return _plane_position(planes[0] if planes else None, path)
+
+
 def _ome_stage_position(path: Path) -> tuple[float, float]:
     """``(x_um, y_um)`` of an OME-TIFF or an OME-Zarr (its ``OME/METADATA.ome.xml``)."""
     if path.is_dir():
@@ -131,7 +140,7 @@ def _ome_stage_position(path: Path) -> tuple[float, float]:
             xml = _zarr_layout(path).ome_xml
         except _ImageError as e:
             raise InputError(path, str(e)) from None
-        return _plane_position(xml, path)
+        return _first_position(xml, path)
     import tifffile
 
     try:
@@ -139,7 +148,7 @@ def _ome_stage_position(path: Path) -> tuple[float, float]:
             xml = tf.ome_metadata
     except (OSError, ValueError, tifffile.TiffFileError) as e:
         raise InputError(path, f"cannot be read as an OME-TIFF ({e})") from None
-    return _plane_position(xml, path)
+    return _first_position(xml, path)
 
 
 def read_ome_positions(folder) -> list[TileSpec]:
@@ -179,9 +188,10 @@ def read_ome_series(path) -> list[TileSpec]:
         raise InputError(path, f"{n} image series: a multi-position OME-TIFF holds one per stage position, and a "
                                f"mosaic needs at least 2 (one stack: use hdrsff reconstruct)")
     stem = path.name[:-len(next(s for s in (".ome.tiff", ".ome.tif") if path.name.lower().endswith(s)))]
+    planes = _first_planes(xml)
     specs = []
     for k in range(n):
-        x, y = _plane_position(xml, path, image=k)
+        x, y = _plane_position(planes[k] if k < len(planes) else None, path)
         specs.append(TileSpec(f"{stem}_s{k}", round(x, POSITION_DECIMALS), round(y, POSITION_DECIMALS), str(path), (),
                               "ome-tiff", k))
     return sorted(specs, key=lambda t: (t.y_um, t.x_um))
